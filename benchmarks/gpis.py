@@ -43,6 +43,8 @@ def parse_args(argv=None):
     parser.add_argument("--exact-queries", type=int, default=2000)
     parser.add_argument("--float64", action="store_true", help="default: float32")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--chunks", type=int, nargs="+", default=[128],
+                        help="query_map chunk sizes to time (the first is the headline)")
     parser.add_argument("--no-octomap", action="store_true")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     return parser.parse_args(argv)
@@ -155,13 +157,19 @@ def bench_queries(args, m, n_queries):
     out = query_map(m, x)
     jax.block_until_ready(out.distance)
     first = time.perf_counter() - start
-    times = []
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        out = query_map(m, x)
+    by_chunk = {}
+    for chunk in args.chunks:
+        out = query_map(m, x, chunk=chunk)  # compiles this chunk size
         jax.block_until_ready(out.distance)
-        times.append(time.perf_counter() - start)
-    ours = float(np.median(times))
+        times = []
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            out = query_map(m, x, chunk=chunk)
+            jax.block_until_ready(out.distance)
+            times.append(time.perf_counter() - start)
+        by_chunk[chunk] = float(np.median(times))
+        print(f"queries, chunk {chunk}: {1e3 * by_chunk[chunk]:.1f} ms", flush=True)
+    ours = by_chunk[args.chunks[0]]
     # Peer: the exact GP (dense Cholesky) on the map's points.
     k = min(len(points), args.exact_points)
     pick = rng.choice(len(points), k, replace=False)
@@ -186,6 +194,7 @@ def bench_queries(args, m, n_queries):
         "first_call_s": first,
         "ours_ms": 1e3 * ours,
         "ours_per_1e6_ms": 1e3 * ours * 1e6 / n_queries,
+        "ms_by_chunk": {str(c): 1e3 * t for c, t in by_chunk.items()},
         "exact_points": k,
         "exact_fit_s": fit_s,
         "exact_per_1e6_ms_scaled": 1e3 * exact_per_query * 1e6,

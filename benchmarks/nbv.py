@@ -186,10 +186,13 @@ def bench_cycle(args):
     )
     stages = Stages(model, spec)
     rows = []
-    for method in ("ours", "frontier"):
+    # The OctoMap baseline maps each scene in sequence on the CPU, so its time grows linearly
+    # with the batch: it runs on the first `peer_scenes` scenes and is compared per scene.
+    for method, m in (("ours", n), ("frontier", min(n, args.peer_scenes))):
+        sub = jax.tree.map(lambda a, m=m: a[:m], (sims, start))
 
-        def episode(cycles, method=method):
-            r = run_episodes(stages, sims, start, method=method, cycles=cycles)
+        def episode(cycles, method=method, sub=sub):
+            r = run_episodes(stages, *sub, method=method, cycles=cycles)
             jax.block_until_ready(r.state)
             return r
 
@@ -202,20 +205,22 @@ def bench_cycle(args):
         cycle = t_one - t_none
         row = {
             "name": f"cycle {method}",
-            "scenes": n,
+            "scenes": m,
             "first_call_s": first,
             "episode_1_cycle_s": t_one,
             "initial_observation_s": t_none,
             "cycle_s": cycle,
-            "cycle_per_scene_ms": 1e3 * cycle / n,
+            "cycle_per_scene_ms": 1e3 * cycle / m,
         }
         print(
-            f"{row['name']:24s} {n:>6d} scenes   one cycle {cycle:8.2f} s "
+            f"{row['name']:24s} {m:>6d} scenes   one cycle {cycle:8.2f} s "
             f"({row['cycle_per_scene_ms']:.1f} ms/scene)   (first call {first:.0f} s)",
             flush=True,
         )
         rows.append(row)
-    rows[0]["vs_frontier_baseline"] = rows[1]["cycle_s"] / max(rows[0]["cycle_s"], 1e-9)
+    rows[0]["vs_frontier_baseline_per_scene"] = rows[1]["cycle_per_scene_ms"] / max(
+        rows[0]["cycle_per_scene_ms"], 1e-9
+    )
     rows.append(stage_breakdown(stages, sims, start, args.repeats))
     return rows
 

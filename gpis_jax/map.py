@@ -684,9 +684,15 @@ def _block_layout(keys: Int[Array, " Q"], block: int, n_blocks: int):
     return order, blk, lane, block_key, blk[-1] + 1
 
 
-def _blocks_needed(keys: np.ndarray, block: int) -> int:
-    _, counts = np.unique(keys, return_counts=True)
-    return int(np.sum(-(-counts // block)))
+@eqx.filter_jit
+def _blocks_needed(m: GPISMap, x: Float[Array, "Q 3"]) -> Int[Array, ""]:
+    """Blocks the queries need, counted on the device (only this scalar goes to the host)."""
+    keys, _ = _group_keys(m, x)
+    skeys = jnp.sort(keys)
+    start = jnp.concatenate([jnp.ones(1, bool), skeys[1:] != skeys[:-1]])
+    pos = jnp.arange(keys.shape[0], dtype=jnp.int32)
+    rank = pos - lax.cummax(jnp.where(start, pos, 0))
+    return jnp.sum(start | (rank % m.query_block == 0), dtype=jnp.int32)
 
 
 def _predict_block(m: GPISMap, key, xb: Float[Array, "B 3"]):
@@ -839,7 +845,7 @@ def query_map(
         if isinstance(x, jax.core.Tracer) or isinstance(m.cell, jax.core.Tracer):
             max_blocks = bound
         else:
-            need = _blocks_needed(np.asarray(_group_keys(m, x)[0]), m.query_block)
+            need = int(_blocks_needed(m, x))
             max_blocks = min(1 << max(need - 1, 0).bit_length(), bound)
     # Whole chunks only: `lax.map` would compile a second program for a remainder.
     chunk = max(1, min(int(chunk), int(max_blocks)))
