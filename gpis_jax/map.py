@@ -684,6 +684,14 @@ def _block_layout(keys: Int[Array, " Q"], block: int, n_blocks: int):
     return order, blk, lane, block_key, blk[-1] + 1
 
 
+def _quarter_octave(n: int) -> int:
+    """The smallest of 1, 2, 3 and `m · 2^k` (m = 4, 5, 6, 7) that is at least `n`."""
+    if n <= 4:
+        return max(n, 1)
+    k = max(n.bit_length() - 3, 0)
+    return next(m << k for m in (4, 5, 6, 7, 8) if m << k >= n)
+
+
 @eqx.filter_jit
 def _blocks_needed(m: GPISMap, x: Float[Array, "Q 3"]) -> Int[Array, ""]:
     """Blocks the queries need, counted on the device (only this scalar goes to the host)."""
@@ -820,7 +828,8 @@ def query_map(
     - `m`: the map; `x`: `float[Q, 3]` world points.
     - `blend`: static, how many of the lowest-variance clusters to blend (1 to 8).
     - `max_blocks`: static number of query blocks. By default it is counted exactly on the
-        host when `x` is concrete (rounded up to a power of two, so few sizes compile), and
+        host when `x` is concrete (rounded up to the next of 4, 5, 6, 7 times a power of two,
+        so few sizes compile and at most a quarter of the blocks is padding), and
         under `jit` the safe bound `⌈Q / query_block⌉ + min(Q, groups)`. Too small a value
         raises a run-time error rather than returning wrong values.
     - `chunk`: blocks evaluated together (memory: `chunk · 8` gathered cluster GPs; raise it
@@ -846,7 +855,7 @@ def query_map(
             max_blocks = bound
         else:
             need = int(_blocks_needed(m, x))
-            max_blocks = min(1 << max(need - 1, 0).bit_length(), bound)
+            max_blocks = min(_quarter_octave(need), bound)
     # Whole chunks only: `lax.map` would compile a second program for a remainder.
     chunk = max(1, min(int(chunk), int(max_blocks)))
     max_blocks = -(-int(max_blocks) // chunk) * chunk
