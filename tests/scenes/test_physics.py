@@ -16,6 +16,7 @@ from scenes import (
     init_state,
     object_positions,
     pile_statistics,
+    settle,
     settle_mujoco,
 )
 
@@ -147,3 +148,23 @@ def test_a_pile_on_rough_ground_settles_on_it_in_mujoco_c():
         for p in pos:  # every brick centre is above the ground under it, none sank through
             h, _ = hfield_height(model.hfield, model.hfield_origin, model.hfield_step, p[:2])
             assert p[2] > float(h) + 0.05
+
+
+def test_a_pile_on_rough_ground_settles_on_it_in_mjx():
+    """MJX's height-field contacts hold the bricks up as MuJoCo C's do (same model and drops)."""
+    from scenes import GREEN, brick_model, rough_ground
+    from scenes._raycast import hfield_height
+
+    ground = rough_ground(1, half=(1.5, 1.5), centre=(0.0, 0.0), spacing=0.1)
+    model = brick_model([GREEN] * 3, ground=ground)
+    layout = (PileLayout((0, 1, 2), (0.0, 0.0)),)
+    q = jax.vmap(lambda k: drop_qpos(k, model, layout))(jax.random.split(jax.random.key(0), 2))
+    states = jax.vmap(lambda x: init_state(model, x))(q)
+    r = jax.jit(jax.vmap(lambda s: settle(model, s, max_steps=1500)))(states)
+    assert np.asarray(r.state.ok).all() and np.asarray(r.settled).all()
+    half_height = 0.1
+    for qpos in np.asarray(r.state.qpos):
+        for p in np.asarray(object_positions(model, jnp.asarray(qpos))):
+            h, _ = hfield_height(model.hfield, model.hfield_origin, model.hfield_step, p[:2])
+            # resting on the ground or on another brick, never sunk into the height field
+            assert p[2] > float(h) + half_height - 0.02
