@@ -43,8 +43,9 @@ def parse_args(argv=None):
     parser.add_argument("--exact-queries", type=int, default=2000)
     parser.add_argument("--float64", action="store_true", help="default: float32")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--chunks", type=int, nargs="+", default=[128],
-                        help="query_map chunk sizes to time (the first is the headline)")
+    parser.add_argument("--chunks", type=int, nargs="+", default=[None],
+                        help="query_map chunk sizes to time (the first is the headline; "
+                        "default: query_map's own)")
     parser.add_argument("--no-octomap", action="store_true")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     return parser.parse_args(argv)
@@ -168,7 +169,7 @@ def bench_queries(args, m, n_queries):
             jax.block_until_ready(out.distance)
             times.append(time.perf_counter() - start)
         by_chunk[chunk] = float(np.median(times))
-        print(f"queries, chunk {chunk}: {1e3 * by_chunk[chunk]:.1f} ms", flush=True)
+        print(f"queries, chunk {chunk or 'default'}: {1e3 * by_chunk[chunk]:.1f} ms", flush=True)
     ours = by_chunk[args.chunks[0]]
     # Peer: the exact GP (dense Cholesky) on the map's points.
     k = min(len(points), args.exact_points)

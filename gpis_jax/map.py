@@ -819,7 +819,7 @@ def query_map(
     *,
     blend: int = 2,
     max_blocks: int | None = None,
-    chunk: int = 128,
+    chunk: int | None = None,
 ) -> MapSample:
     """The map's field at query points (module docstring).
 
@@ -832,8 +832,10 @@ def query_map(
         so few sizes compile and at most a quarter of the blocks is padding), and
         under `jit` the safe bound `⌈Q / query_block⌉ + min(Q, groups)`. Too small a value
         raises a run-time error rather than returning wrong values.
-    - `chunk`: blocks evaluated together (memory: `chunk · 8` gathered cluster GPs; raise it
-        on accelerators, where each `lax.map` step costs a few kernel launches).
+    - `chunk`: blocks evaluated together (memory: `chunk · 8` gathered cluster GPs). By
+        default 128 on the CPU and 512 on accelerators, where each `lax.map` step costs a few
+        kernel launches (on an H100, 10⁶ queries took 41 ms at 128, 38 ms at 512, 46 ms at
+        2048).
 
     **Returns:** a `MapSample`: signed distance, gradient, normal, variances and the gradient
     of the variance at every query. Queries outside every cluster (or non-finite) read the
@@ -856,6 +858,8 @@ def query_map(
         else:
             need = int(_blocks_needed(m, x))
             max_blocks = min(_quarter_octave(need), bound)
+    if chunk is None:
+        chunk = 128 if jax.default_backend() == "cpu" else 512
     # Whole chunks only: `lax.map` would compile a second program for a remainder.
     chunk = max(1, min(int(chunk), int(max_blocks)))
     max_blocks = -(-int(max_blocks) // chunk) * chunk
