@@ -1,11 +1,14 @@
-"""The machine, device and commit a benchmark ran on (every benchmark prints and records it)."""
+"""The machine, device and commit a benchmark ran on (every benchmark prints and records it),
+and the median wall time every benchmark reports."""
 
 from __future__ import annotations
 
 import os
 import platform
+import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,3 +50,21 @@ def machine_info(*paths: str, **extra) -> dict:
         "git_commit": commit,
         **extra,
     }
+
+
+def wall_times(fn, repeats: int, *, warmup: bool = False) -> list[float]:
+    """Wall times in seconds of `repeats` calls of `fn()` (after one untimed call if `warmup`);
+    `fn` must block until its result is ready."""
+    if warmup:
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def median_time(fn, repeats: int, *, warmup: bool = False) -> float:
+    """Median of `wall_times`."""
+    return statistics.median(wall_times(fn, repeats, warmup=warmup))

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import _machine
+from _machine import median_time
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,15 +55,6 @@ def machine_info():
     return _machine.machine_info("nbv", "benchmarks")
 
 
-def median_time(fn, repeats):
-    import numpy as np
-
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def synthetic_scenes(count, candidates, seed=0):

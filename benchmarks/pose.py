@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 import _machine
@@ -52,15 +51,7 @@ def machine_info():
 
 
 def median_time(fn, repeats):
-    import numpy as np
-
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return _machine.median_time(fn, repeats, warmup=True)
 
 
 def open3d_system2(points, leaf=0.01, threshold=0.01, tolerance=0.02, min_size=50):

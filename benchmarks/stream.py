@@ -26,8 +26,8 @@ import importlib.util
 import io
 import json
 import os
+import statistics
 import sys
-import time
 from pathlib import Path
 
 import _machine
@@ -55,17 +55,10 @@ def machine_info(cores):
 
 def median_ms(fn, repeats, with_min=False):
     """Median (and, with `with_min`, minimum: the least disturbed run on a shared machine)."""
-    import numpy as np
-
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
+    times = _machine.wall_times(fn, repeats, warmup=True)
     if with_min:
-        return 1e3 * float(np.median(times)), 1e3 * float(np.min(times))
-    return 1e3 * float(np.median(times))
+        return 1e3 * statistics.median(times), 1e3 * min(times)
+    return 1e3 * statistics.median(times)
 
 
 def pillow_round_trip(frame, depth_kind, quality, with_colour):
