@@ -16,9 +16,10 @@ and budget; they differ in the map and the view choice only.
 `drive`, `pick_brick`, `measure`), vmapped over a batch of scenes sharing one `SceneModel` and
 jitted once (`Stages`): the same compiled programs serve the three methods. `run_episodes`
 loops over the cycles in Python, calling them; the OctoMap baselines update their maps on the
-host between calls. With a `jax.sharding.Sharding` for the batch axis (`sharding=`), the batched
-inputs are placed with it and every stage runs sharded over the devices (GSPMD), giving the same
-results as unsharded runs.
+host between calls. With a `NamedSharding` of the batch axis (`sharding=`), the batched inputs
+are placed with it and every stage runs per shard (`jax.shard_map` of the vmapped stage: each
+device computes its own scenes, with no communication), giving each scene the result of an
+unsharded run of its shard's scenes.
 
 **Robot motion.** The base drives around the target candidate's pile: its polar coordinates
 about the pile centre are interpolated (the shortest way round, the path the travel factor
@@ -443,26 +444,60 @@ class Stages:
     """The batched stages of one scene model and spec, each jitted once (shared by methods).
 
     `model` and `spec` are closed over; every method takes batched arguments (leading axis S).
+    `sharded(sharding)` gives the same stages run per shard (see there).
     """
 
     def __init__(self, model: SceneModel, spec: EpisodeSpec):
         self.model, self.spec = model, spec
         m, s = model, spec
-        self.true_height = jax.jit(jax.vmap(lambda sim: true_height(m, sim, s.grid)))
-        self.observe = jax.jit(jax.vmap(lambda sim, pose, k: observe(m, sim, pose, k, s)))
-        self.see = jax.jit(jax.vmap(lambda b, sim, f: see_bricks(m, b, sim, f, s)))
-        self.plan = jax.jit(jax.vmap(lambda v, st, w: plan(v, st, w, s)))
-        self.plan_moving = jax.jit(jax.vmap(lambda v, st, w: plan(v, st, w, s, move_on=True)))
-        self.plan_random = jax.jit(jax.vmap(lambda k, v, st: plan_random(k, v, st, s)))
-        self.drive = jax.jit(jax.vmap(lambda st, sel, c, t: drive(st, sel, c, t, s)))
-        self.pick = jax.jit(jax.vmap(lambda st: pick_brick(m, st, s)))
-        self.measure = jax.jit(jax.vmap(lambda st, v, t: measure(st, v, t, s)))
-        self.accumulate = jax.jit(jax.vmap(accumulate_coverage))
-        self.update_map = jax.jit(
-            jax.vmap(lambda mp, f: update_gpis_map(mp, f.depth, f.K, f.T_world_cam, s.gpis))
-        )
-        self.map_view = jax.jit(jax.vmap(lambda mp: gpis_map_view(mp, s.grid)))
-        self.decision = jax.jit(jax.vmap(lambda v, c, st, t: decision(m, v, c, st, t)))
+        self._batched = {
+            "true_height": jax.vmap(lambda sim: true_height(m, sim, s.grid)),
+            "observe": jax.vmap(lambda sim, pose, k: observe(m, sim, pose, k, s)),
+            "see": jax.vmap(lambda b, sim, f: see_bricks(m, b, sim, f, s)),
+            "plan": jax.vmap(lambda v, st, w: plan(v, st, w, s)),
+            "plan_moving": jax.vmap(lambda v, st, w: plan(v, st, w, s, move_on=True)),
+            "plan_random": jax.vmap(lambda k, v, st: plan_random(k, v, st, s)),
+            "drive": jax.vmap(lambda st, sel, c, t: drive(st, sel, c, t, s)),
+            "pick": jax.vmap(lambda st: pick_brick(m, st, s)),
+            "measure": jax.vmap(lambda st, v, t: measure(st, v, t, s)),
+            "accumulate": jax.vmap(accumulate_coverage),
+            "update_map": jax.vmap(
+                lambda mp, f: update_gpis_map(mp, f.depth, f.K, f.T_world_cam, s.gpis)
+            ),
+            "map_view": jax.vmap(lambda mp: gpis_map_view(mp, s.grid)),
+            "decision": jax.vmap(lambda v, c, st, t: decision(m, v, c, st, t)),
+        }
+        for name, fn in self._batched.items():
+            setattr(self, name, jax.jit(fn))
+        self._shards: dict = {}
+
+    def sharded(self, sharding: jax.sharding.NamedSharding) -> Stages:
+        """The stages with the batch split over `sharding`'s devices, each device running the
+        vmapped stage on its own scenes (`jax.shard_map`; the scenes are independent, so there
+        is no communication). Left to GSPMD, a vmapped `top_k`, scatter or while loop was
+        all-gathered over the batch and computed whole on every device.
+
+        `sharding`: a `NamedSharding` whose spec splits the leading axis over one mesh axis
+        (e.g. `PartitionSpec("scenes")`). The batch must divide by that axis' size.
+        """
+        if sharding not in self._shards:
+            spec = sharding.spec
+            if len(spec) < 1 or spec[0] is None or any(a is not None for a in spec[1:]):
+                raise ValueError(
+                    f"sharding must split the leading (scene) axis only, got {spec}"
+                )
+            split = jax.sharding.PartitionSpec(spec[0])
+            copy = object.__new__(Stages)
+            copy.model, copy.spec, copy._batched, copy._shards = (
+                self.model, self.spec, self._batched, {}
+            )
+            for name, fn in self._batched.items():
+                per_shard = jax.shard_map(
+                    fn, mesh=sharding.mesh, in_specs=split, out_specs=split, check_vma=False
+                )
+                setattr(copy, name, jax.jit(per_shard))
+            self._shards[sharding] = copy
+        return self._shards[sharding]
 
 
 def _empty_maps(spec: EpisodeSpec, count: int, dtype):
@@ -531,7 +566,9 @@ def run_episodes(
         ``(S, 2)``), so that a scene draws the same noise whatever batch it runs in (paired
         comparisons of methods and weights).
     - `sharding`: optional sharding of the batch axis (e.g. a `NamedSharding` over a 1-D
-        mesh with `PartitionSpec("scenes")`).
+        mesh with `PartitionSpec("scenes")`): the inputs are placed with it and, for a
+        `NamedSharding`, every stage runs per shard (`Stages.sharded`); the batch must divide
+        by the number of devices.
     - `progress`: show a tqdm bar over the cycles.
     - `cycles`: the budget, if not `stages.spec.cycles` (the compiled stages do not depend on
         it).
@@ -544,6 +581,8 @@ def run_episodes(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     spec, model = stages.spec, stages.model
     count = int(np.shape(start)[0])
+    if isinstance(sharding, jax.sharding.NamedSharding):
+        stages = stages.sharded(sharding)
     if weights is None:
         weights = UtilityWeights()
     if method == "frontier":

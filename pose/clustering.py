@@ -22,7 +22,7 @@ from jaxtyping import Array, Bool, Int
 
 from pose._components import connected_components
 from pose.cloud import Cloud
-from pose.neighbours import Neighbours, radius_neighbours
+from pose.neighbours import Neighbours, default_table_size, radius_neighbours
 
 __all__ = ["Clusters", "euclidean_clusters", "labels_from_roots"]
 
@@ -88,9 +88,51 @@ def labels_from_roots(
         "max_candidates",
         "table_size",
         "max_iterations",
+        "slots",
     ),
 )
 def _euclidean_clusters(
+    points,
+    valid,
+    tolerance,
+    min_size,
+    max_size,
+    max_clusters,
+    max_neighbours,
+    max_candidates,
+    table_size,
+    max_iterations,
+    slots,
+):
+    n = points.shape[0]
+    # The whole cloud's cell table for the compacted one too: a smaller table would coarsen
+    # the cells and lengthen every query's candidate runs.
+    table_size = default_table_size(n) if table_size is None else table_size
+    args = (tolerance, min_size, max_size, max_clusters, max_neighbours, max_candidates,
+            table_size, max_iterations)
+    if slots is None or slots >= n:
+        return _clusters_of(points, valid, *args)
+
+    def compacted(_):
+        # The valid points in index order in `slots` slots: the same graph, components and
+        # (index-ordered) tie-breaks, at a fraction of the work when few points are valid.
+        pos = jnp.cumsum(valid, dtype=jnp.int32) - 1
+        where = jnp.where(valid & (pos < slots), pos, slots)
+        idx = jnp.full((slots,), n, jnp.int32).at[where].set(jnp.arange(n, dtype=jnp.int32),
+                                                             mode="drop")
+        used = idx < n
+        sub = jnp.where(used[:, None], points[jnp.minimum(idx, n - 1)], 0)
+        c = _clusters_of(sub, used, *args)
+        labels = jnp.full((n,), -1, jnp.int32).at[idx].set(c.labels, mode="drop")
+        return eqx.tree_at(lambda t: t.labels, c, labels)
+
+    def whole(_):
+        return _clusters_of(points, valid, *args)
+
+    return lax.cond(jnp.sum(valid) <= slots, compacted, whole, None)
+
+
+def _clusters_of(
     points,
     valid,
     tolerance,
@@ -138,6 +180,7 @@ def euclidean_clusters(
     max_candidates: int = 256,
     table_size: int | None = None,
     max_iterations: int = 64,
+    slots: int | None = None,
 ) -> Clusters:
     """Euclidean clusters of the valid points of `cloud` (PCL semantics, module docstring).
 
@@ -151,6 +194,9 @@ def euclidean_clusters(
         with more than `max_neighbours` points within `tolerance` keeps only some of its edges
         (`overflow`; clusters may then split).
     - `max_iterations`: static bound on the label-propagation rounds.
+    - `slots`: static; when at most this many points are valid, they are clustered in a
+        compacted cloud of `slots` slots (the same clusters and labels, less work for a sparse
+        cloud: a `lax.cond`, so under `vmap` both branches run). `None`: never compact.
 
     **Returns:** `Clusters`. An empty cloud gives no cluster (`count = 0`).
     """
@@ -161,6 +207,8 @@ def euclidean_clusters(
         raise ValueError(f"need 1 <= min_size <= max_size, got {min_size}, {max_size}")
     if max_clusters < 1:
         raise ValueError(f"max_clusters must be >= 1, got {max_clusters}")
+    if slots is not None and slots < 1:
+        raise ValueError(f"slots must be >= 1 or None, got {slots}")
     return _euclidean_clusters(
         cloud.points,
         cloud.valid,
@@ -172,4 +220,5 @@ def euclidean_clusters(
         int(max_candidates),
         None if table_size is None else int(table_size),
         int(max_iterations),
+        None if slots is None else int(slots),
     )

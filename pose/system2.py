@@ -55,6 +55,8 @@ class System2Config(eqx.Module):
     - `cluster_tolerance`: Euclidean clustering radius (m); `min_cluster_size`,
       `max_cluster_size`: points (traced); `max_clusters`: output slots.
     - `capacity`: voxel-cloud slots; `max_neighbours`, `max_candidates`: neighbour search.
+    - `cluster_slots`: when at most this many points lie above the plane, they are clustered
+      in a compacted cloud of this many slots (same result, less work; `None`: never).
     """
 
     leaf: float = 0.01
@@ -69,6 +71,7 @@ class System2Config(eqx.Module):
     capacity: int = eqx.field(static=True, default=32768)
     max_neighbours: int = eqx.field(static=True, default=32)
     max_candidates: int = eqx.field(static=True, default=128)
+    cluster_slots: int | None = eqx.field(static=True, default=2048)
 
 
 class Detections(eqx.Module):
@@ -147,6 +150,7 @@ def _detect(key, cloud: Cloud, index, camera, config: System2Config) -> Detectio
         max_clusters=config.max_clusters,
         max_neighbours=config.max_neighbours,
         max_candidates=config.max_candidates,
+        slots=config.cluster_slots,
     )
     boxes, frames = boxes_per_label(objects.points, clusters.labels, config.max_clusters)
     return Detections(

@@ -99,12 +99,25 @@ sys.path.insert(0, {here!r})
 from episode_case import build_case, records_to_numpy
 from nbv.episode import run_episodes
 assert len(jax.devices()) == 4, jax.devices()
+import re
 stages, sims, start = build_case()
 sharding = NamedSharding(Mesh(np.array(jax.devices()), ("scenes",)), PartitionSpec("scenes"))
+per_shard = stages.sharded(sharding)
+collectives = {{}}
+def counting(name, f):
+    def call(*args):
+        if name not in collectives:  # the compiled, partitioned program of the first call
+            text = f.lower(*args).compile().as_text()
+            collectives[name] = len(re.findall(
+                r"(all-gather|all-reduce|all-to-all|collective-permute|reduce-scatter)", text))
+        return f(*args)
+    return call
+for name in list(per_shard._batched):
+    setattr(per_shard, name, counting(name, getattr(per_shard, name)))
 result = run_episodes(stages, sims, start, method="ours", sharding=sharding)
 spread = len(result.state.pose.sharding.device_set)
 records = {{k: v.tolist() for k, v in records_to_numpy(result.records).items()}}
-print(json.dumps({{"devices": spread, "records": records}}))
+print(json.dumps({{"devices": spread, "records": records, "collectives": collectives}}))
 """
 
 
@@ -123,6 +136,8 @@ def test_sharded_batch_matches_unsharded(ours, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["devices"] == 4
+    # each device runs its own scenes: no stage is gathered over the batch
+    assert result["collectives"] and not any(result["collectives"].values()), result["collectives"]
     expected = ours
     for name, value in result["records"].items():
         value = np.asarray(value)

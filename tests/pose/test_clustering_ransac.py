@@ -77,6 +77,23 @@ def test_size_limits_order_and_empty(mug):
         euclidean_clusters(mug, 0.02, min_size=0)
 
 
+@pytest.mark.parametrize("keep_every", [1, 7], ids=["more-than-slots", "sparse"])
+def test_compacted_clusters_equal_the_whole_cloud(mug, keep_every):
+    """`slots` clusters a sparse cloud in fewer slots (or falls back): identical output."""
+    keep = np.zeros(mug.capacity, bool)
+    keep[::keep_every] = True
+    cloud = select(mug, keep)
+    opts = dict(min_size=3, max_clusters=16, max_neighbours=48)
+    whole = euclidean_clusters(cloud, 0.03, **opts)
+    slots = int(np.asarray(cloud.valid).sum()) + 5 if keep_every > 1 else 256
+    compact = jax.jit(lambda c: euclidean_clusters(c, 0.03, slots=slots, **opts))(cloud)
+    for name in ("labels", "sizes", "valid", "count", "overflow"):
+        np.testing.assert_array_equal(getattr(compact, name), getattr(whole, name), err_msg=name)
+    assert int(whole.count) > 1
+    with pytest.raises(ValueError, match="slots"):
+        euclidean_clusters(cloud, 0.03, slots=0)
+
+
 def test_ransac_plane_equals_open3d_on_real_scans(pcl_dir, mug):
     from pose.io import load_pcd
 
