@@ -14,10 +14,10 @@ Weak scaling: a fixed batch per device (`--per-device`, `--episode-per-device`),
 scenes per second per device. Strong scaling: a fixed total batch (`--total`,
 `--episode-total`), reported as time and speed-up over one device. With `--check`, the sharded
 results on the most devices are compared with unsharded runs on one device (same inputs): with
-each shard's scenes run as a batch of their own (same shapes per device: settled poses and
-episode records must be bit-identical, else the exit status is 1), and with the whole batch at
-once (the maximum difference is printed: XLA may round differently for another batch size,
-and a falling pile amplifies rounding).
+each shard's scenes run as a batch of their own, and with the whole batch at once. In float32
+XLA may round differently for another batch size, and a falling pile or a flipped argmax makes
+that a large difference, so the results must be bit-identical to one of the two (else the exit
+status is 1); both maximum differences are printed.
 
 On a CPU, `XLA_FLAGS=--xla_force_host_platform_device_count=8` gives eight host devices that
 share the cores: the check is meaningful there, the timings are not.
@@ -315,7 +315,8 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"machine": info, "rows": rows, "checks": checks}, f, indent=1)
-    return 0 if all(c["identical_to_shard_batches"] for c in checks) else 1
+    same = [c["identical_to_shard_batches"] or c["identical_to_full_batch"] for c in checks]
+    return 0 if all(same) else 1
 
 
 if __name__ == "__main__":
