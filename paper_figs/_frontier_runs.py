@@ -10,7 +10,6 @@ folder and cached there, since several figures and Table 3.1 read it.
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +27,7 @@ from frontiers.replay import (
     replay_simulated,
 )
 from frontiers.scans import beam_angles
+from paper_figs._cache import cached
 from paper_figs._data import data_dir
 
 NAMES = tuple(DETECTORS)  # Naive, NaiveAA, WFD, WFD-INC, EWFD, FTFD
@@ -56,14 +56,6 @@ SETTINGS = {
 }
 
 
-def _cached(out: Path, key: str, compute):
-    path = out / "cache" / f"{key}.pkl"
-    if path.exists():
-        return pickle.loads(path.read_bytes())
-    result = compute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(pickle.dumps(result))
-    return result
 
 
 def _summarise(runs, last) -> dict:
@@ -107,7 +99,7 @@ def log_run(name: str, quick: bool, out: Path, *, resolution: float = 0.05, ever
         )
         return _summarise(runs, tail.last)
 
-    return _cached(out, key, compute)
+    return cached(out, key, compute)
 
 
 EXP1_BEAMS = 361  # 0.5 degree steps over 180 degrees, as a SICK laser
@@ -140,7 +132,7 @@ def experiment1_run(quick: bool, out: Path, max_range_cells: int):
         )
         return _summarise(runs, tail.last) | {"poses": poses}
 
-    return _cached(out, key, compute)
+    return cached(out, key, compute)
 
 
 def per_iteration_ms(run: dict) -> float:

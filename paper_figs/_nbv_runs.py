@@ -21,7 +21,6 @@ Tables 4.1, 4.2, Fig. 4.5 and the learned weights share runs.
 from __future__ import annotations
 
 import math
-import pickle
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,6 +34,7 @@ from nbv.episode import EpisodeSpec, Stages, run_episodes
 from nbv.gpis_adapter import GPISMapSpec
 from nbv.grid import GroundGrid
 from nbv.utility import UtilitySpec, UtilityWeights
+from paper_figs._cache import cached
 from scenes.bricks import GREEN
 from scenes.noise import D435
 from scenes.physics import init_state, settle
@@ -61,17 +61,6 @@ WALL_BOTTOM = ((-0.9, 0.0), (-0.3, 0.0), (0.3, 0.0), (0.9, 0.0))
 WALL_TOP = ((-0.35, 0.0), (0.35, 0.0))
 
 
-def cached(out: Path, key: str, compute):
-    """`compute()` once per output folder, pickled under ``out/cache``."""
-    path = out / "cache" / f"{key}.pkl"
-    if path.exists():
-        with path.open("rb") as f:
-            return pickle.load(f)
-    value = compute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("wb") as f:
-        pickle.dump(value, f)
-    return value
 
 
 _MODELS: dict = {}

@@ -14,13 +14,13 @@ of 3 mm plus 0.1 % of z^2 (7 mm at 2 m), with D435 quantisation and grazing drop
 from __future__ import annotations
 
 import hashlib
-import pickle
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from paper_figs._cache import cached
 from pose import Cloud, from_depth
 from scenes import (
     Camera,
@@ -39,15 +39,6 @@ _render_one = jax.jit(render)
 _noisy = jax.jit(jax.vmap(add_depth_noise, in_axes=(0, None, None, None)))
 
 
-def cached(out: Path, key: str, compute):
-    """`compute()` once per output folder (pickled under `out/cache`)."""
-    path = out / "cache" / f"{key}.pkl"
-    if path.exists():
-        return pickle.loads(path.read_bytes())
-    result = compute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(pickle.dumps(result))
-    return result
 
 
 def camera(scenario, index: int) -> Camera:

@@ -18,12 +18,12 @@ from frontiers.carmen import read_carmen_log
 from frontiers.detectors import DETECTORS
 from frontiers.evaluation import compare_detectors
 from frontiers.replay import KeepLast, replay_log
+from paper_figs._cache import cached
 from paper_figs._data import data_dir
 from paper_figs._frontier_runs import (
     ACTIVE_AREA,
     LOGS,
     NAMES,
-    _cached,
     experiment1_run,
     log_run,
     per_iteration_ms,
@@ -116,7 +116,7 @@ def _unchanged_map_ratio(quick: bool, out: Path) -> dict[str, float]:
             ratios[n] = float(np.median(times) / np.mean(runs[n].seconds[-50:]))
         return ratios
 
-    return _cached(out, f"table3_1_unchanged_{'quick' if quick else 'full'}", compute)
+    return cached(out, f"table3_1_unchanged_{'quick' if quick else 'full'}", compute)
 
 
 def run(quick: bool, out: Path) -> list[Row]:
