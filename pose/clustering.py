@@ -108,10 +108,34 @@ def _euclidean_clusters(
     # The whole cloud's cell table for the compacted one too: a smaller table would coarsen
     # the cells and lengthen every query's candidate runs.
     table_size = default_table_size(n) if table_size is None else table_size
-    args = (tolerance, min_size, max_size, max_clusters, max_neighbours, max_candidates,
-            table_size, max_iterations)
+
+    def clusters_of(points, valid):
+        nb: Neighbours = radius_neighbours(
+            points,
+            valid,
+            tolerance,
+            max_neighbours=max_neighbours,
+            max_candidates=max_candidates,
+            table_size=table_size,
+            with_distance=False,
+        )
+        root, converged, _ = connected_components(
+            jnp.maximum(nb.index, 0), nb.mask, symmetric=True, max_iterations=max_iterations
+        )
+        labels, sizes, kept, count = labels_from_roots(
+            root, valid, min_size=min_size, max_size=max_size, max_clusters=max_clusters
+        )
+        return Clusters(
+            labels=labels,
+            sizes=sizes,
+            valid=kept,
+            count=count,
+            overflow=nb.overflow | (count > max_clusters),
+            converged=converged,
+        )
+
     if slots is None or slots >= n:
-        return _clusters_of(points, valid, *args)
+        return clusters_of(points, valid)
 
     def compacted(_):
         # The valid points in index order in `slots` slots: the same graph, components and
@@ -122,50 +146,12 @@ def _euclidean_clusters(
                                                              mode="drop")
         used = idx < n
         sub = jnp.where(used[:, None], points[jnp.minimum(idx, n - 1)], 0)
-        c = _clusters_of(sub, used, *args)
+        c = clusters_of(sub, used)
         labels = jnp.full((n,), -1, jnp.int32).at[idx].set(c.labels, mode="drop")
         return eqx.tree_at(lambda t: t.labels, c, labels)
 
-    def whole(_):
-        return _clusters_of(points, valid, *args)
-
-    return lax.cond(jnp.sum(valid) <= slots, compacted, whole, None)
-
-
-def _clusters_of(
-    points,
-    valid,
-    tolerance,
-    min_size,
-    max_size,
-    max_clusters,
-    max_neighbours,
-    max_candidates,
-    table_size,
-    max_iterations,
-):
-    nb: Neighbours = radius_neighbours(
-        points,
-        valid,
-        tolerance,
-        max_neighbours=max_neighbours,
-        max_candidates=max_candidates,
-        table_size=table_size,
-        with_distance=False,
-    )
-    root, converged, _ = connected_components(
-        jnp.maximum(nb.index, 0), nb.mask, symmetric=True, max_iterations=max_iterations
-    )
-    labels, sizes, kept, count = labels_from_roots(
-        root, valid, min_size=min_size, max_size=max_size, max_clusters=max_clusters
-    )
-    return Clusters(
-        labels=labels,
-        sizes=sizes,
-        valid=kept,
-        count=count,
-        overflow=nb.overflow | (count > max_clusters),
-        converged=converged,
+    return lax.cond(
+        jnp.sum(valid) <= slots, compacted, lambda _: clusters_of(points, valid), None
     )
 
 
