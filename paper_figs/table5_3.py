@@ -10,12 +10,12 @@ reports that System 1 is "significantly" slower, the price of its accuracy).
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from paper_figs._timing import median_seconds
 from paper_figs.registry import Row
 from paper_figs.table5_1_5_2 import icp_integrated, scenario_frames, system1_config
 from pose import average_poses, detect_surfaces, icp, plane_model_cloud
@@ -23,14 +23,6 @@ from pose import average_poses, detect_surfaces, icp, plane_model_cloud
 TITLE = "Table 5.3: execution time of System 1 and the ICP-integrated system (this CPU)"
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def run(quick: bool, out: Path) -> list[Row]:
@@ -67,11 +59,13 @@ def run(quick: bool, out: Path) -> list[Row]:
 
         return icp_open3d(model, pts, T0, max_distance=0.1, max_iterations=50)
 
-    t1 = _median_time(system1, repeats)
-    t_icp = _median_time(icp_system, repeats)
-    t_front = _median_time(lambda: jax.block_until_ready(detect_surfaces(clouds[-1], cfg)), repeats)
-    t_jicp = _median_time(jax_icp_only, repeats)
-    t_oicp = _median_time(o3d_icp_only, repeats)
+    t1 = median_seconds(system1, repeats)
+    t_icp = median_seconds(icp_system, repeats)
+    t_front = median_seconds(
+        lambda: jax.block_until_ready(detect_surfaces(clouds[-1], cfg)), repeats
+    )
+    t_jicp = median_seconds(jax_icp_only, repeats)
+    t_oicp = median_seconds(o3d_icp_only, repeats)
     n = len(clouds)
     return [
         Row(

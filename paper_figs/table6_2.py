@@ -23,7 +23,6 @@ pick for a given bandwidth.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import matplotlib
@@ -35,6 +34,7 @@ import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from paper_figs._data import data_dir  # noqa: E402
+from paper_figs._timing import median_seconds
 from paper_figs.registry import Row  # noqa: E402
 from stream import (  # noqa: E402
     JpegColour,
@@ -88,14 +88,6 @@ def load_frames(quick: bool):
     return frames
 
 
-def _median_ms(fn, repeats):
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def measure(frame, depth_codec, colour_codec, every, repeats):
@@ -121,9 +113,9 @@ def measure(frame, depth_codec, colour_codec, every, repeats):
         "bytes": len(data),
         "depth_bytes": len(message.depth),
         "colour_bytes": len(message.colour),
-        "encode_ms": _median_ms(encode, repeats),
-        "decode_ms": _median_ms(lambda: decode_frame(unpack_message(data)), repeats),
-        "reconstruct_ms": _median_ms(rebuild, repeats),
+        "encode_ms": 1e3 * median_seconds(encode, repeats),
+        "decode_ms": 1e3 * median_seconds(lambda: decode_frame(unpack_message(data)), repeats),
+        "reconstruct_ms": 1e3 * median_seconds(rebuild, repeats),
         "error": error,
         "psnr": psnr(frame.colour, decoded.colour) if with_colour else float("nan"),
         "decoded": decoded.depth,
