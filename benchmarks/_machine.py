@@ -3,6 +3,7 @@ and the median wall time every benchmark reports."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import statistics
@@ -68,3 +69,23 @@ def wall_times(fn, repeats: int, *, warmup: bool = False) -> list[float]:
 def median_time(fn, repeats: int, *, warmup: bool = False) -> float:
     """Median of `wall_times`."""
     return statistics.median(wall_times(fn, repeats, warmup=warmup))
+
+
+def use_platform(device: str) -> None:
+    """Run JAX on `device` ("cpu" or "gpu": CUDA) and import the packages from the checkout
+    (this folder holds scripts named like them, which would shadow them). Call before jax."""
+    os.environ["JAX_PLATFORMS"] = "cpu" if device == "cpu" else "cuda"
+    sys.path.insert(0, str(ROOT))
+
+
+def print_info(info: dict) -> None:
+    for key, value in info.items():
+        print(f"{key}: {value}")
+
+
+def write_json(path: Path | None, payload) -> None:
+    """`payload` as indented JSON at `path` (its folder made), if a path is given."""
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(payload, indent=2))

@@ -14,9 +14,6 @@ checked against scipy before they are timed.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import sys
 import time
 from pathlib import Path
 
@@ -220,15 +217,13 @@ def bench_batch(batch, side, repeats):
 
 def main(argv=None):
     args = parse_args(argv)
-    os.environ["JAX_PLATFORMS"] = "cpu" if args.device == "cpu" else "cuda"
-    sys.path.insert(0, str(ROOT))
+    _machine.use_platform(args.device)
     import numpy as np
 
     from frontiers.grid import load_map_image, load_map_yaml
 
     info = machine_info()
-    for key, value in info.items():
-        print(f"{key}: {value}")
+    _machine.print_info(info)
     print(
         f"\n{'grid':24s} {'shape':>11s} {'frontier':>9s} {'groups':>7s} {'ours ms':>10s} "
         f"{'in jit ms':>10s} {'scipy ms':>10s} {'speedup':>9s}"
@@ -254,9 +249,7 @@ def main(argv=None):
         rows.append(bench_grid(f"synthetic {size}", cells, args.repeats, not args.no_jit))
     if args.batch:
         rows.append(bench_batch(args.batch, args.batch_side, args.repeats))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"machine": info, "results": rows}, indent=2))
+    _machine.write_json(args.json, {"machine": info, "results": rows})
     return rows
 
 

@@ -19,9 +19,6 @@ Targets (issue 3, on the GPU): fusion under 30 ms per frame, 10^6 queries under 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import sys
 import time
 from pathlib import Path
 
@@ -213,8 +210,7 @@ def bench_queries(args, m, n_queries):
 
 def main(argv=None):
     args = parse_args(argv)
-    os.environ["JAX_PLATFORMS"] = "cpu" if args.device == "cpu" else "cuda"
-    sys.path.insert(0, str(ROOT))
+    _machine.use_platform(args.device)
     import jax
 
     if args.float64:
@@ -226,16 +222,13 @@ def main(argv=None):
     height = args.height or (240 if args.quick else 480)
     n_queries = args.queries or (10**5 if args.quick else 10**6)
     info = machine_info()
-    for key, value in info.items():
-        print(f"{key}: {value}")
+    _machine.print_info(info)
     print(f"dtype: {jnp.dtype(dtype).name}\n")
     fusion, m = bench_fusion(args, dtype, width, height)
     queries = bench_queries(args, m, n_queries)
     results = {"machine": info, "dtype": jnp.dtype(dtype).name, "fusion": fusion,
                "queries": queries}
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
+    _machine.write_json(args.json, results)
     return results
 
 

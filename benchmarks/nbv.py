@@ -21,9 +21,6 @@ Times are medians of `--repeats` runs after a warm-up, with `block_until_ready`.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import sys
 import time
 from pathlib import Path
 
@@ -255,27 +252,21 @@ def stage_breakdown(stages, sims, start, repeats):
 
 def main(argv=None):
     args = parse_args(argv)
-    os.environ["JAX_PLATFORMS"] = "cpu" if args.device == "cpu" else "cuda"
-    sys.path.insert(0, str(ROOT))
+    _machine.use_platform(args.device)
     import jax
 
     if args.float64:
         jax.config.update("jax_enable_x64", True)
     info = machine_info()
-    for key, value in info.items():
-        print(f"{key}: {value}")
+    _machine.print_info(info)
     print()
     rows = bench_utility(args)
     if not args.no_cycle:
         rows += bench_cycle(args)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(
-            json.dumps(
-                {"machine": info, "args": vars(args) | {"json": str(args.json)}, "results": rows},
-                indent=2,
-            )
-        )
+    _machine.write_json(
+        args.json,
+        {"machine": info, "args": vars(args) | {"json": str(args.json)}, "results": rows},
+    )
     return rows
 
 

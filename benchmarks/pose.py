@@ -22,9 +22,6 @@ Times are medians of `--repeats` runs after a warm-up (compilation excluded), wi
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import sys
 from pathlib import Path
 
 import _machine
@@ -273,21 +270,17 @@ def print_row(row):
 
 def main(argv=None):
     args = parse_args(argv)
-    os.environ["JAX_PLATFORMS"] = "cpu" if args.device == "cpu" else "cuda"
-    sys.path.insert(0, str(ROOT))
+    _machine.use_platform(args.device)
     repeats = args.repeats or (3 if args.quick else 10)
     info = machine_info()
-    for k, v in info.items():
-        print(f"{k}: {v}")
+    _machine.print_info(info)
     print(f"\n{'case':46s} {'ours ms':>10s} {'in jit ms':>10s} {'peer ms':>10s} {'peer/ours':>8s}")
     rows = (
         bench_system2(args, repeats)
         + bench_system1(args, repeats)
         + bench_region_growing(args, repeats)
     )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"machine": info, "results": rows}, indent=2))
+    _machine.write_json(args.json, {"machine": info, "results": rows})
     return rows
 
 

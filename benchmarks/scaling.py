@@ -312,9 +312,7 @@ def main(argv=None) -> int:
                              args.episode_per_device, args.episode_total, args.repeats)
     args.check = args.check or args.check_only
     checks = check_rows(settle_case, episode_case, max(counts), args) if args.check else []
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"machine": info, "rows": rows, "checks": checks}, f, indent=1)
+    _machine.write_json(args.json, {"machine": info, "rows": rows, "checks": checks})
     same = [c["identical_to_shard_batches"] or c["identical_to_full_batch"] for c in checks]
     return 0 if all(same) else 1
 

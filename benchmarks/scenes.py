@@ -269,8 +269,7 @@ def main(argv=None) -> int:
             f"{row['render_over_c_time']:.1f}x mj_multiRay's time; pick {row['pick_s']:.1f} s",
             flush=True,
         )
-    if args.json:
-        args.json.write_text(json.dumps({"machine": info, "results": results}, indent=1))
+    _machine.write_json(args.json, {"machine": info, "results": results})
     return 0
 
 

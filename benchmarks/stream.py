@@ -24,10 +24,8 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import io
-import json
 import os
 import statistics
-import sys
 from pathlib import Path
 
 import _machine
@@ -226,12 +224,11 @@ def bench_reconstruction(frames, repeats, batch):
 
 def main(argv=None):
     args = parse_args(argv)
-    os.environ["JAX_PLATFORMS"] = "cpu" if args.device == "cpu" else "cuda"
+    _machine.use_platform(args.device)
     cores = args.cores if args.cores is not None else (1 if args.device == "cpu" else 0)
     if cores:
         allowed = sorted(os.sched_getaffinity(0))
         os.sched_setaffinity(0, set(allowed[:cores]))
-    sys.path.insert(0, str(ROOT))
     from stream import load_organised_pcd, load_tum_frame, rescale_depth
 
     repeats = 5 if args.quick else args.repeats
@@ -241,16 +238,13 @@ def main(argv=None):
     if not args.quick and importlib.util.find_spec("open3d") is not None:
         frames.append(load_organised_pcd(args.data_dir / "pcl_data" / "mOSD" / "learn0.pcd"))
     info = machine_info(cores)
-    for key, value in info.items():
-        print(f"{key}: {value}")
+    _machine.print_info(info)
     results = {
         "machine": info,
         "codecs": bench_codecs(frames, repeats),
         "reconstruction": bench_reconstruction(frames, repeats, args.batch),
     }
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
+    _machine.write_json(args.json, results)
     return results
 
 
