@@ -564,7 +564,10 @@ def run_episodes(
     - `key`: the key of the random baseline's choices and of the sensor noise (default
         `PRNGKey(0)`), split into one stream per scene; or one key per scene (shape
         ``(S, 2)``), so that a scene draws the same noise whatever batch it runs in (paired
-        comparisons of methods and weights).
+        comparisons of methods and weights). In float32 a scene's results still depend a
+        little on the batch shape (XLA rounds differently), which the loop's discrete steps
+        can amplify (in the tests, a base pose 5 mm apart after one cycle); in float64 they
+        agree to 1e-9.
     - `sharding`: optional sharding of the batch axis (e.g. a `NamedSharding` over a 1-D
         mesh with `PartitionSpec("scenes")`): the inputs are placed with it and, for a
         `NamedSharding`, every stage runs per shard (`Stages.sharded`); the batch must divide
