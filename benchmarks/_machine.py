@@ -6,11 +6,11 @@ from __future__ import annotations
 import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from paper_figs._timing import median_seconds, wall_times  # noqa: F401 (re-exported)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,22 +53,10 @@ def machine_info(*paths: str, **extra) -> dict:
     }
 
 
-def wall_times(fn, repeats: int, *, warmup: bool = False) -> list[float]:
-    """Wall times in seconds of `repeats` calls of `fn()` (after one untimed call if `warmup`);
-    `fn` must block until its result is ready."""
-    if warmup:
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return times
-
-
 def median_time(fn, repeats: int, *, warmup: bool = False) -> float:
-    """Median of `wall_times`."""
-    return statistics.median(wall_times(fn, repeats, warmup=warmup))
+    """`paper_figs._timing.median_seconds`, by default without the warm-up call (most
+    benchmarks warm up themselves, to report the first call)."""
+    return median_seconds(fn, repeats, warmup=warmup)
 
 
 def use_platform(device: str) -> None:

@@ -72,17 +72,10 @@ def bench_system2(args, repeats):
     import jax
     import numpy as np
 
-    from pose import System2Config, load_pcd, system2
+    from paper_figs.system2_mosd import CONFIG as cfg  # the setting whose accuracy is reported
+    from pose import load_pcd, system2
     from pose.io import read_pcd
 
-    cfg = System2Config(
-        leaf=0.01,
-        max_distance=2.0,
-        ransac_threshold=0.01,
-        cluster_tolerance=0.02,
-        min_cluster_size=50,
-        capacity=16384,
-    )
     rows = []
     names = ("learn0", "test0") if args.quick else ("learn0", "learn5", "learn17", "test0")
     jitted = jax.jit(lambda k, c: system2(k, c, cfg))
