@@ -444,13 +444,23 @@ class Stages:
     """The batched stages of one scene model and spec, each jitted once (shared by methods).
 
     `model` and `spec` are closed over; every method takes batched arguments (leading axis S).
-    `sharded(sharding)` gives the same stages run per shard (see there).
+    With `sharding` (a `NamedSharding` splitting the leading axis over one mesh axis, e.g.
+    `PartitionSpec("scenes")`), each device runs the vmapped stage on its own scenes
+    (`jax.shard_map`; the scenes are independent, so there is no communication). Left to
+    GSPMD, a vmapped `top_k`, scatter or while loop was all-gathered over the batch and
+    computed whole on every device. The batch must divide by that axis' size.
     """
 
-    def __init__(self, model: SceneModel, spec: EpisodeSpec):
-        self.model, self.spec = model, spec
+    def __init__(
+        self,
+        model: SceneModel,
+        spec: EpisodeSpec,
+        sharding: jax.sharding.NamedSharding | None = None,
+    ):
+        self.model, self.spec, self.sharding = model, spec, sharding
+        self._shards: dict = {}
         m, s = model, spec
-        self._batched = {
+        batched = {
             "true_height": jax.vmap(lambda sim: true_height(m, sim, s.grid)),
             "observe": jax.vmap(lambda sim, pose, k: observe(m, sim, pose, k, s)),
             "see": jax.vmap(lambda b, sim, f: see_bricks(m, b, sim, f, s)),
@@ -467,36 +477,29 @@ class Stages:
             "map_view": jax.vmap(lambda mp: gpis_map_view(mp, s.grid)),
             "decision": jax.vmap(lambda v, c, st, t: decision(m, v, c, st, t)),
         }
-        for name, fn in self._batched.items():
-            setattr(self, name, jax.jit(fn))
-        self._shards: dict = {}
-
-    def sharded(self, sharding: jax.sharding.NamedSharding) -> Stages:
-        """The stages with the batch split over `sharding`'s devices, each device running the
-        vmapped stage on its own scenes (`jax.shard_map`; the scenes are independent, so there
-        is no communication). Left to GSPMD, a vmapped `top_k`, scatter or while loop was
-        all-gathered over the batch and computed whole on every device.
-
-        `sharding`: a `NamedSharding` whose spec splits the leading axis over one mesh axis
-        (e.g. `PartitionSpec("scenes")`). The batch must divide by that axis' size.
-        """
-        if sharding not in self._shards:
-            spec = sharding.spec
-            if len(spec) < 1 or spec[0] is None or any(a is not None for a in spec[1:]):
+        self.names = tuple(batched)
+        if sharding is not None:
+            spec_ = sharding.spec
+            if len(spec_) < 1 or spec_[0] is None or any(a is not None for a in spec_[1:]):
                 raise ValueError(
-                    f"sharding must split the leading (scene) axis only, got {spec}"
+                    f"sharding must split the leading (scene) axis only, got {spec_}"
                 )
-            split = jax.sharding.PartitionSpec(spec[0])
-            copy = object.__new__(Stages)
-            copy.model, copy.spec, copy._batched, copy._shards = (
-                self.model, self.spec, self._batched, {}
-            )
-            for name, fn in self._batched.items():
-                per_shard = jax.shard_map(
+            split = jax.sharding.PartitionSpec(spec_[0])
+            batched = {
+                name: jax.shard_map(
                     fn, mesh=sharding.mesh, in_specs=split, out_specs=split, check_vma=False
                 )
-                setattr(copy, name, jax.jit(per_shard))
-            self._shards[sharding] = copy
+                for name, fn in batched.items()
+            }
+        for name, fn in batched.items():
+            setattr(self, name, jax.jit(fn))
+
+    def sharded(self, sharding: jax.sharding.NamedSharding) -> Stages:
+        """These stages split over `sharding` (see the class), built once per sharding."""
+        if sharding == self.sharding:
+            return self
+        if sharding not in self._shards:
+            self._shards[sharding] = Stages(self.model, self.spec, sharding)
         return self._shards[sharding]
 
 

@@ -112,7 +112,7 @@ def counting(name, f):
                 r"(all-gather|all-reduce|all-to-all|collective-permute|reduce-scatter)", text))
         return f(*args)
     return call
-for name in list(per_shard._batched):
+for name in per_shard.names:
     setattr(per_shard, name, counting(name, getattr(per_shard, name)))
 result = run_episodes(stages, sims, start, method="ours", sharding=sharding)
 spread = len(result.state.pose.sharding.device_set)
