@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pickle
 from pathlib import Path
 
@@ -15,5 +16,8 @@ def cached(out: Path, key: str, compute):
         return pickle.loads(path.read_bytes())
     result = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(pickle.dumps(result))
+    # Write then rename, so that processes sharing a folder never read a half-written file.
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_bytes(pickle.dumps(result))
+    os.replace(tmp, path)
     return result
