@@ -10,7 +10,8 @@
 - selection: `select_nbv`, `select_random`, `choose_brick`; status codes in `nbv.status`;
 - metrics: `nbv.metrics` (bricks %, map coverage %, falls, collisions); ground truth:
   `box_top_heights`;
-- the robot: `RobotSpec`, `camera_pose`;
+- the robot: `RobotSpec`, `camera_pose`; its base's planar laser scanner: `LaserSpec`,
+  `laser_scan`, `update_obstacles` (the obstacles candidates and paths keep clear of);
 - maps: the dynamic GPIS map (`GPISMapSpec`, `create_gpis_map`, `update_gpis_map`,
   `gpis_map_view`) and the OctoMap baseline (`OctoMapMapper`, `FRONTIER_ONLY`);
 - the loop: `EpisodeSpec`, `Stages`, `run_episodes` (methods ``"ours"``, ``"frontier"``,
@@ -38,6 +39,7 @@ from nbv.episode import (
 )
 from nbv.gpis_adapter import GPISMapSpec, create_gpis_map, gpis_map_view, update_gpis_map
 from nbv.grid import GroundGrid, bilinear, cell_centres
+from nbv.laser import LaserSpec, laser_scan, update_obstacles
 from nbv.learn import Decision, FitResult, fit, surrogate
 from nbv.mapview import MapView
 from nbv.metrics import EpisodeMetrics, base_collides, bricks_picked_percent, coverage_percent
@@ -70,6 +72,9 @@ __all__ = [
     "METHODS",
     "THESIS_NAMES",
     "AgentState",
+    "LaserSpec",
+    "laser_scan",
+    "update_obstacles",
     "BrickBelief",
     "BrickChoice",
     "CandidateSpec",

@@ -56,6 +56,10 @@ class CandidateSpec(eqx.Module):
     - `standoff`: distance from a segment's midpoint to its candidate base centre, metres.
     - `base_radius`: radius of the disc the base occupies (collision check), metres.
     - `unknown_is_obstacle`: static; if set, bases may not stand on unknown ground either.
+    - `join_cells`: static; footprint parts at most ``2 * join_cells`` cells apart are one pile
+        (`scene_candidates`). A gap narrower than the base cannot be driven into, so the parts
+        of one pile seen through gaps between its bricks must not each get a ring of candidates
+        (one part's ring would stand in the other part's unseen bricks). 0: no joining.
     """
 
     num_segments: int = eqx.field(static=True, default=50)
@@ -66,6 +70,7 @@ class CandidateSpec(eqx.Module):
     standoff: float | Array = 0.85
     base_radius: float | Array = 0.4
     unknown_is_obstacle: bool = eqx.field(static=True, default=False)
+    join_cells: int = eqx.field(static=True, default=0)
 
 
 class Candidates(eqx.Module):
@@ -300,6 +305,17 @@ def pile_components(
     return masks, valid
 
 
+def _dilate(mask: Bool[Array, "H W"], cells: int) -> Bool[Array, "H W"]:
+    """`mask` grown by `cells` cells (8-connected: a square of side ``2 * cells + 1``)."""
+    if cells <= 0:
+        return mask
+    side = 2 * cells + 1
+    grown = jax.lax.reduce_window(
+        mask.astype(jnp.int32), jnp.int32(0), jax.lax.max, (side, side), (1, 1), "SAME"
+    )
+    return grown > 0
+
+
 def scene_candidates(
     grid: GroundGrid,
     field: Float[ArrayLike, "H W"],
@@ -313,7 +329,8 @@ def scene_candidates(
     """Candidates around every pile of a scene: `pile_candidates` per footprint component.
 
     The known footprint is split into its `max_piles` largest 8-connected components (static;
-    smaller ones than `min_pile_cells` cells are ignored); each gets ``spec.num_segments``
+    parts at most ``2 * spec.join_cells`` cells apart count as one; smaller ones than
+    `min_pile_cells` cells are ignored); each gets ``spec.num_segments``
     candidates around it, the other piles counting as obstacles for its bases. Slots of absent
     piles are invalid.
 
@@ -325,7 +342,10 @@ def scene_candidates(
     known = jnp.asarray(known, float)
     blocked = jnp.zeros(grid.shape, bool) if blocked is None else jnp.asarray(blocked, bool)
     pile = (field > spec.level) & (known > spec.known_threshold)
-    masks, present = pile_components(pile, max_piles, min_pile_cells)
+    groups, _ = pile_components(_dilate(pile, spec.join_cells), max_piles, 1)
+    masks = groups & pile[None]
+    present = jnp.sum(masks, axis=(1, 2)) >= min_pile_cells
+    masks = masks & present[:, None, None]
 
     def one(mask):
         others = pile & ~mask

@@ -50,6 +50,7 @@ from nbv import status
 from nbv.candidates import Candidates, CandidateSpec, scene_candidates
 from nbv.gpis_adapter import GPISMapSpec, create_gpis_map, gpis_map_view, update_gpis_map
 from nbv.grid import GroundGrid
+from nbv.laser import LaserSpec, update_obstacles
 from nbv.learn import Decision
 from nbv.mapview import MapView
 from nbv.metrics import base_collides, bricks_picked_percent, surface_covered
@@ -106,7 +107,9 @@ class EpisodeSpec(eqx.Module):
     `failure_capacity`; numbers `fall_threshold` (m), `coverage_tolerance` (m),
     `octomap_resolution` (m, the baselines' leaf); `noise` (the depth sensor's
     `scenes.noise.DepthNoise`, e.g. `scenes.noise.D435`; None: exact depth); `min_move` (m:
-    the baselines never pick a candidate this close to where the base stands, see `plan`).
+    the baselines never pick a candidate this close to where the base stands, see `plan`);
+    `laser` (the base's planar scanner, `nbv.laser.LaserSpec`; None: none): the obstacles it
+    has seen join the mapped footprint that candidates and paths keep clear of.
     """
 
     grid: GroundGrid
@@ -125,6 +128,7 @@ class EpisodeSpec(eqx.Module):
     coverage_tolerance: float | Array = 0.05
     octomap_resolution: float = eqx.field(static=True, default=0.03)
     noise: DepthNoise | None = None
+    laser: LaserSpec | None = LaserSpec()
 
 
 class AgentState(eqx.Module):
@@ -132,7 +136,8 @@ class AgentState(eqx.Module):
 
     **Fields:** `sim` (the physics); `pose` (base ``(x, y, yaw)``); `belief` (known bricks);
     `failures` (failed views); `picked` `bool[n]` (bricks picked so far); `initial` `bool[n]`
-    (the bricks of the pile at the start).
+    (the bricks of the pile at the start); `obstacles` `bool[H, W]` (what the base's laser
+    has seen on the grid, `nbv.laser.update_obstacles`; all False without a laser).
     """
 
     sim: SimState
@@ -141,6 +146,7 @@ class AgentState(eqx.Module):
     failures: FailureMemory
     picked: Bool[Array, " n"]
     initial: Bool[Array, " n"]
+    obstacles: Bool[Array, "H W"]
 
 
 class Frame(eqx.Module):
@@ -208,9 +214,18 @@ def init_agent(
     failures = FailureMemory(
         failures.position.astype(sim.qpos.dtype), failures.valid, failures.count
     )
-    return AgentState(
-        sim, jnp.asarray(pose, sim.qpos.dtype), belief, failures, jnp.zeros(n, bool), present
+    pose = jnp.asarray(pose, sim.qpos.dtype)
+    obstacles = _scan(
+        jnp.zeros(spec.grid.shape, bool), true_height(model, sim, spec.grid), pose, spec
     )
+    return AgentState(sim, pose, belief, failures, jnp.zeros(n, bool), present, obstacles)
+
+
+def _scan(obstacles, truth, pose, spec: EpisodeSpec):
+    """The obstacle grid after a laser scan from `pose` (unchanged without a laser)."""
+    if spec.laser is None:
+        return obstacles
+    return update_obstacles(obstacles, spec.grid, truth, pose, spec.laser)
 
 
 def true_height(model: SceneModel, sim: SimState, grid: GroundGrid) -> Float[Array, "H W"]:
@@ -254,8 +269,14 @@ def see_bricks(
 
 
 def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_on: bool):
+    # The laser's obstacles are known footprint at the scan height: candidates stand clear of
+    # them, and the contour the base drives around encloses them.
+    seen = state.obstacles
+    scan_height = 0.0 if spec.laser is None else spec.laser.height
+    field = jnp.where(seen, jnp.maximum(view.height, scan_height), view.height)
+    known = jnp.where(seen, 1.0, view.known)
     cands = scene_candidates(
-        view.grid, view.height, view.known, max_piles=spec.max_piles, spec=spec.candidates
+        view.grid, field, known, max_piles=spec.max_piles, spec=spec.candidates
     )
     if move_on:
         d = cands.pose[:, :2] - state.pose[None, :2]
@@ -316,7 +337,11 @@ def drive(
 
     The path keeps at least the stand-off distance from the pile's mapped contour: at each
     sample angle its radius is the larger of the interpolated one and the contour's radius
-    there plus `candidates.standoff`.
+    there plus `candidates.standoff`. With a laser (`spec.laser`) the base scans at every path
+    sample and stops before a sample where its disc would overlap an obstacle seen so far (the
+    navigation of a real base), ending there facing the pile centre; the scan updates
+    `state.obstacles`. The collision is the base disc overlapping the true pile at a sample
+    it reached.
     """
     target = selection.pose
     index = jnp.maximum(selection.index, 0)
@@ -341,15 +366,33 @@ def drive(
     r = jnp.maximum(r, jax.vmap(clearance)(a))
     r = r.at[-1].set(r1)  # the path ends at the candidate itself
     path = centre[None, :] + jnp.stack([r * jnp.cos(a), r * jnp.sin(a)], -1)
-    hits = jax.vmap(
-        lambda p: base_collides(
-            spec.grid, truth, p, spec.robot.base_radius, level=spec.candidates.level
-        )
-    )(path)
     moved = selection.valid
+    radius = spec.robot.base_radius
+
+    def advance(carry, next_xy):
+        # Scan where the base stands; stop short of a step onto an obstacle seen so far.
+        xy, obstacles, stopped = carry
+        obstacles = _scan(obstacles, truth, jnp.concatenate([xy, state.pose[2:]]), spec)
+        blocked = base_collides(
+            spec.grid, obstacles.astype(truth.dtype), next_xy, radius, level=0.5
+        )
+        stopped = stopped | blocked | ~moved
+        xy = jnp.where(stopped, xy, next_xy)
+        return (xy, obstacles, stopped), xy
+
+    start = (state.pose[:2], state.obstacles, jnp.bool_(False))
+    (xy, obstacles, stopped), visited = jax.lax.scan(advance, start, path)
+    hits = jax.vmap(
+        lambda p: base_collides(spec.grid, truth, p, radius, level=spec.candidates.level)
+    )(visited)
     collided = moved & jnp.any(hits)
-    pose = jnp.where(moved, target, state.pose)
-    return eqx.tree_at(lambda s_: s_.pose, state, pose), collided
+    # A move stopped short ends facing the pile centre; a whole one at the candidate's yaw.
+    toward = centre - xy
+    facing = jnp.arctan2(toward[1], toward[0])
+    yaw = jnp.where(stopped, facing, target[2])
+    pose = jnp.where(moved, jnp.concatenate([xy, yaw[None]]), state.pose)
+    obstacles = _scan(obstacles, truth, pose, spec)
+    return eqx.tree_at(lambda s_: (s_.pose, s_.obstacles), state, (pose, obstacles)), collided
 
 
 class PickOutcome(NamedTuple):
@@ -377,7 +420,11 @@ def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickO
     belief = BrickBelief(state.belief.position, state.belief.valid & ~attempted)
     picked = state.picked | (success & (jnp.arange(model.n_objects) == b))
     failures = state.failures.add(state.pose[:2], ~success)
-    new = AgentState(result.state, state.pose, belief, failures, picked, state.initial)
+    # The pile changed: the laser scans it again from where the base stands.
+    obstacles = _scan(
+        state.obstacles, true_height(model, result.state, spec.grid), state.pose, spec
+    )
+    new = AgentState(result.state, state.pose, belief, failures, picked, state.initial, obstacles)
     code = jnp.where(choice.valid & ~success, status.NO_REACHABLE_BRICK, choice.status)
     return PickOutcome(
         new,
@@ -481,9 +528,7 @@ class Stages:
         if sharding is not None:
             spec_ = sharding.spec
             if len(spec_) < 1 or spec_[0] is None or any(a is not None for a in spec_[1:]):
-                raise ValueError(
-                    f"sharding must split the leading (scene) axis only, got {spec_}"
-                )
+                raise ValueError(f"sharding must split the leading (scene) axis only, got {spec_}")
             split = jax.sharding.PartitionSpec(spec_[0])
             batched = {
                 name: jax.shard_map(

@@ -127,6 +127,49 @@ def test_scene_candidates_split_two_piles():
     assert np.asarray(one.valid)[24:].sum() == 0 and np.asarray(one.valid)[:24].all()
 
 
+def test_parts_of_one_pile_closer_than_the_join_are_one_pile():
+    # Two bricks 0.2 m apart (4 cells): one pile to a robot whose base cannot enter the gap.
+    h = np.maximum(ellipse_heights(0.0, -0.25, 0.4, 0.3), ellipse_heights(1.0, -0.25, 0.4, 0.3))
+    apart = pile_candidates_2(h, np.ones(GRID.shape))
+    assert set(np.asarray(apart.pile)[np.asarray(apart.exists)]) == {0, 1}
+    join = CandidateSpec(
+        num_segments=24, ray_samples=80, max_radius=1.9, standoff=0.6, join_cells=3
+    )
+    c = jax.jit(lambda h, k: scene_candidates(GRID, h, k, max_piles=2, spec=join))(
+        h, np.ones(GRID.shape)
+    )
+    exists = np.asarray(c.exists)
+    assert exists[:24].any() and not exists[24:].any()
+    np.testing.assert_allclose(np.asarray(c.centre)[0], [0.5, -0.25], atol=0.03)
+    # No valid base stands on either part.
+    pile = np.asarray(h) > SPEC.level
+    for x, y, _ in np.asarray(c.pose)[np.asarray(c.valid)]:
+        i, j = (
+            int((y - GRID.origin[1]) / GRID.resolution),
+            int((x - GRID.origin[0]) / GRID.resolution),
+        )
+        assert not pile[i, j]
+    # Piles farther apart than the join stay two.
+    far = np.maximum(ellipse_heights(-0.5, -0.25, 0.4, 0.4), ellipse_heights(1.5, -0.25, 0.4, 0.3))
+    two = jax.jit(lambda h, k: scene_candidates(GRID, h, k, max_piles=2, spec=join))(
+        far, np.ones(GRID.shape)
+    )
+    assert set(np.asarray(two.pile)[np.asarray(two.exists)]) == {0, 1}
+
+
+@given(st.integers(0, 3), st.integers(0, 2**31 - 1))
+@settings(max_examples=20, deadline=None)
+def test_dilate_matches_scipy(cells, seed):
+    from scipy import ndimage
+
+    from nbv.candidates import _dilate
+
+    mask = np.random.default_rng(seed).random((17, 23)) < 0.05
+    ours = np.asarray(_dilate(jnp.asarray(mask), cells))
+    ref = ndimage.binary_dilation(mask, np.ones((2 * cells + 1,) * 2, bool)) if cells else mask
+    np.testing.assert_array_equal(ours, ref)
+
+
 def test_vmap_matches_a_loop():
     hs = np.stack([ellipse_heights(0.5, -0.25, a, 0.5) for a in (0.5, 0.7, 0.9)])
     known = np.ones((3, *GRID.shape))

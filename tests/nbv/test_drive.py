@@ -1,0 +1,81 @@
+"""Driving round a pile: the base's laser stops it short of an obstacle the map has not seen."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nbv import status
+from nbv.candidates import Candidates
+from nbv.episode import AgentState, EpisodeSpec, drive
+from nbv.grid import GroundGrid, cell_centres
+from nbv.metrics import base_collides
+from nbv.select import Selection
+
+GRID = GroundGrid.around([0.0, 0.0], 3.0, 0.1)
+SPEC = EpisodeSpec(grid=GRID)
+
+
+def hidden_block() -> np.ndarray:
+    """The true heights: a small mapped pile at the origin and a block north-east of it that
+    the map has not seen, on the way round from west to east."""
+    xy = np.asarray(cell_centres(GRID))
+    h = np.where(np.hypot(xy[..., 0], xy[..., 1]) < 0.4, 0.3, 0.0)
+    block = (np.abs(xy[..., 0] - 0.9) < 0.3) & (np.abs(xy[..., 1] - 0.9) < 0.3)
+    return np.where(block, 0.2, h)
+
+
+def round_trip():
+    k = 8
+    angles = np.arange(k) * 2 * np.pi / k
+    contour = 0.5 * np.stack([np.cos(angles), np.sin(angles)], -1)
+    target = jnp.array([1.5, 0.0, np.pi])
+    cands = Candidates(
+        pose=jnp.tile(target, (k, 1)),
+        contour=jnp.asarray(contour),
+        midpoint=jnp.asarray(contour),
+        normal=jnp.asarray(contour / 0.5),
+        imaginary=jnp.zeros(k, bool),
+        exists=jnp.ones(k, bool),
+        valid=jnp.ones(k, bool),
+        centre=jnp.zeros((k, 2)),
+        pile=jnp.zeros(k, jnp.int32),
+        status=jnp.int32(status.OK),
+    )
+    # From the west, the shortest way round to the east candidate passes north (+0.1 rad).
+    start = jnp.array([-1.5, 0.01, 0.0])
+    sel = Selection(jnp.int32(0), target, jnp.float32(1.0), jnp.bool_(True), jnp.int32(status.OK))
+    state = AgentState(None, start, None, None, None, None, jnp.zeros(GRID.shape, bool))
+    return state, sel, cands
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_laser_stops_the_base_short_of_an_unseen_block(jit):
+    state, sel, cands = round_trip()
+    truth = jnp.asarray(hidden_block())
+    go = eqx.filter_jit(drive) if jit else drive
+    blind, blind_hit = go(state, sel, cands, truth, dataclasses.replace(SPEC, laser=None))
+    assert bool(blind_hit)  # without a laser it drives through the block to the target
+    np.testing.assert_allclose(np.asarray(blind.pose), np.asarray(sel.pose), atol=1e-6)
+    moved, hit = go(state, sel, cands, truth, SPEC)
+    assert not bool(hit)
+    pose = np.asarray(moved.pose)
+    assert np.hypot(*(pose[:2] - np.asarray(sel.pose[:2]))) > 0.5  # stopped short
+    assert not bool(base_collides(GRID, truth, jnp.asarray(pose[:2]), SPEC.robot.base_radius))
+    # It faces the pile centre, and its laser has seen the block.
+    np.testing.assert_allclose(pose[2], np.arctan2(-pose[1], -pose[0]), atol=1e-5)
+    xy = np.asarray(cell_centres(GRID))
+    block = (np.abs(xy[..., 0] - 0.9) < 0.3) & (np.abs(xy[..., 1] - 0.9) < 0.3)
+    assert np.asarray(moved.obstacles)[block].any()
+
+
+def test_no_selection_does_not_move():
+    state, sel, cands = round_trip()
+    none = dataclasses.replace(sel, valid=jnp.bool_(False), index=jnp.int32(-1))
+    moved, hit = drive(state, none, cands, jnp.asarray(hidden_block()), SPEC)
+    assert not bool(hit)
+    np.testing.assert_array_equal(np.asarray(moved.pose), np.asarray(state.pose))
