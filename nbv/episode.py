@@ -24,9 +24,12 @@ unsharded run of its shard's scenes.
 **Robot motion.** The base drives around the target candidate's pile: its polar coordinates
 about the pile centre are interpolated (the shortest way round, the path the travel factor
 measures), kept at least the stand-off distance off the pile's mapped contour. The move
-collides when the base disc at any of `path_samples` points of that
-path, or at the target, overlaps the *true* pile footprint (the map may be wrong); collisions are
-counted, the motion is not stopped (as the Gazebo base of the thesis, which pushes on).
+collides when the base disc at any of the `path_samples` points of that path it reached (the
+last is the target) overlaps the *true* pile footprint (the map may be wrong); collisions are
+counted. The base's planar laser (`EpisodeSpec.laser`, `nbv.laser`) scans at every path sample:
+what it has seen joins the footprint the candidates are made from, and the base stops before a
+step onto a seen obstacle (the navigation of a real base). Without it (``laser=None``) the base
+drives on through whatever the map has not seen.
 
 **Picks.** The robot picks the highest known brick within the arm's reach (`select.choose_brick`).
 The pick succeeds when that brick is still present and truly within reach (a brick may have
