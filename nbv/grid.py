@@ -97,10 +97,13 @@ def bilinear(
     return top * (1 - t[0]) + bottom * t[0]
 
 
+def cell_index(grid: GroundGrid, xy: Float[Array, "2"]) -> tuple[Array, Array]:
+    """``(row, col)`` of the cell holding world ``xy`` (the border cell outside the grid)."""
+    ny, nx = grid.shape
+    col_row = jnp.floor((xy - grid.origin) / grid.resolution).astype(jnp.int32)
+    return jnp.clip(col_row[1], 0, ny - 1), jnp.clip(col_row[0], 0, nx - 1)
+
+
 def nearest(grid: GroundGrid, field: Array, xy: Float[Array, "2"]) -> Array:
     """Value of the cell holding world ``xy`` (border cells outside the grid)."""
-    ny, nx = grid.shape
-    col_row = jnp.floor((xy - grid.origin) / grid.resolution).astype(int)
-    j = jnp.clip(col_row[0], 0, nx - 1)
-    i = jnp.clip(col_row[1], 0, ny - 1)
-    return field[i, j]
+    return field[cell_index(grid, xy)]

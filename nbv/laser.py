@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from nbv.grid import GroundGrid, inside_grid
+from nbv.grid import GroundGrid, cell_index, inside_grid
 
 __all__ = ["LaserSpec", "laser_scan", "update_obstacles"]
 
@@ -34,12 +34,6 @@ class LaserSpec(eqx.Module):
     max_range: float | Array = 4.0
     rays: int = eqx.field(static=True, default=360)
     samples: int = eqx.field(static=True, default=80)
-
-
-def _cell(grid: GroundGrid, xy: Float[Array, "2"]) -> tuple[Array, Array]:
-    ny, nx = grid.shape
-    col_row = jnp.floor((xy - grid.origin) / grid.resolution).astype(jnp.int32)
-    return jnp.clip(col_row[1], 0, ny - 1), jnp.clip(col_row[0], 0, nx - 1)
 
 
 def laser_scan(
@@ -62,13 +56,13 @@ def laser_scan(
     t = (jnp.arange(spec.samples) + 1.0) * (spec.max_range / spec.samples)
     points = pose[None, None, :2] + t[None, :, None] * directions[:, None, :]  # [R, M, 2]
     flat = points.reshape(-1, 2)
-    rows, cols = jax.vmap(lambda p: _cell(grid, p))(flat)
+    rows, cols = jax.vmap(lambda p: cell_index(grid, p))(flat)
     on_grid = jax.vmap(lambda p: inside_grid(grid, p))(flat)
     tall = on_grid & (true_height[rows, cols] > spec.height)
     tall, on_grid = tall.reshape(spec.rays, -1), on_grid.reshape(spec.rays, -1)
-    blocked_before = jnp.cumsum(tall | ~on_grid, axis=1) > 0  # the beam has ended at or before
-    crossed = ~blocked_before & on_grid
-    first_hit = tall & (jnp.cumsum(tall | ~on_grid, axis=1) == 1)
+    ends = jnp.cumsum(tall | ~on_grid, axis=1)  # > 0: the beam has ended at or before
+    crossed = (ends == 0) & on_grid
+    first_hit = tall & (ends == 1)
     empty = jnp.zeros(grid.shape, bool)
     hit = empty.at[rows, cols].max(first_hit.reshape(-1))
     free = empty.at[rows, cols].max(crossed.reshape(-1))
