@@ -61,8 +61,6 @@ WALL_BOTTOM = ((-0.9, 0.0), (-0.3, 0.0), (0.3, 0.0), (0.9, 0.0))
 WALL_TOP = ((-0.35, 0.0), (0.35, 0.0))
 
 
-
-
 _MODELS: dict = {}
 
 
@@ -286,11 +284,15 @@ def benchmark_slots(quick: bool) -> dict:
     return slots
 
 
-def benchmark_records(out: Path, quick: bool) -> dict:
-    """``{case: {method: records}}`` of Table 4.2 (ours with its decisions recorded)."""
+def benchmark_records(out: Path, quick: bool, methods: Sequence[str] = tuple(METHOD_NAMES)) -> dict:
+    """``{case: {method: records}}`` of Table 4.2 (ours with its decisions recorded).
+
+    `methods` picks a subset (the learned weights need ours alone); each method's batches are
+    cached on their own, so a subset reads and writes the same caches as the whole.
+    """
     slots = benchmark_slots(quick)
     res = {k: {} for k in CASES}
-    for method in METHOD_NAMES:
+    for method in methods:
         if quick:  # every case in one batch: one compiled program for all
             flat = [s for k in CASES for s in slots[k]]
             r = run_slots(out, "benchmark", flat, method, quick, record=(method == "ours"))

@@ -46,7 +46,7 @@ def learned(out: Path, quick: bool) -> dict:
     spec = episode_spec(quick)
 
     def compute():
-        res = benchmark_records(out, quick)
+        res = benchmark_records(out, quick, methods=("ours",))  # the baselines are not needed
         parts = [_flatten(res[k]["ours"]["decisions"]) for k in CASES]
         train = jax.tree.map(lambda *a: jnp.concatenate(a), *parts[:2])
         held_back = parts[2]  # case 3's decisions validate (early stopping)
