@@ -42,7 +42,13 @@ from nbv.grid import GroundGrid, bilinear, cell_centres
 from nbv.laser import LaserSpec, laser_scan, update_obstacles
 from nbv.learn import Decision, FitResult, fit, surrogate
 from nbv.mapview import MapView
-from nbv.metrics import EpisodeMetrics, base_collides, bricks_picked_percent, coverage_percent
+from nbv.metrics import (
+    EpisodeMetrics,
+    base_collides,
+    base_overlap,
+    bricks_picked_percent,
+    coverage_percent,
+)
 from nbv.robot import RobotSpec, arm_base, camera_pose, intrinsics
 from nbv.select import BrickChoice, Selection, choose_brick, select_nbv, select_random
 from nbv.truth import box_top_heights
@@ -98,6 +104,7 @@ __all__ = [
     "UtilityWeights",
     "arm_base",
     "base_collides",
+    "base_overlap",
     "batched_utility",
     "bilinear",
     "box_top_heights",

@@ -56,7 +56,7 @@ from nbv.grid import GroundGrid
 from nbv.laser import LaserSpec, update_obstacles
 from nbv.learn import Decision
 from nbv.mapview import MapView
-from nbv.metrics import base_collides, bricks_picked_percent, surface_covered
+from nbv.metrics import base_collides, base_overlap, bricks_picked_percent, surface_covered
 from nbv.robot import RobotSpec, camera_pose, intrinsics
 from nbv.select import Selection, choose_brick, select_nbv, select_random
 from nbv.truth import box_top_heights
@@ -125,7 +125,7 @@ class EpisodeSpec(eqx.Module):
     pick_steps: int = eqx.field(static=True, default=300)
     path_samples: int = eqx.field(static=True, default=16)
     min_brick_pixels: int = eqx.field(static=True, default=3)
-    failure_capacity: int = eqx.field(static=True, default=8)
+    failure_capacity: int = eqx.field(static=True, default=32)
     fall_threshold: float = eqx.field(static=True, default=0.05)
     min_move: float | Array = 0.3
     coverage_tolerance: float | Array = 0.05
@@ -373,12 +373,15 @@ def drive(
     radius = spec.robot.base_radius
 
     def advance(carry, next_xy):
-        # Scan where the base stands; stop short of a step onto an obstacle seen so far.
+        # Scan where the base stands; stop short of a step onto an obstacle seen so far. A
+        # base already on one (a brick rolled against it in a re-settle) may step off it, so
+        # long as the step does not take it deeper: otherwise it could never move again.
         xy, obstacles, stopped = carry
         obstacles = _scan(obstacles, truth, jnp.concatenate([xy, state.pose[2:]]), spec)
-        blocked = base_collides(
-            spec.grid, obstacles.astype(truth.dtype), next_xy, radius, level=0.5
-        )
+        seen = obstacles.astype(truth.dtype)
+        here = base_overlap(spec.grid, seen, xy, radius, level=0.5)
+        there = base_overlap(spec.grid, seen, next_xy, radius, level=0.5)
+        blocked = (there > 0) & ((here == 0) | (there > here))
         stopped = stopped | blocked | ~moved
         xy = jnp.where(stopped, xy, next_xy)
         return (xy, obstacles, stopped), xy
@@ -395,7 +398,14 @@ def drive(
     yaw = jnp.where(stopped, facing, target[2])
     pose = jnp.where(moved, jnp.concatenate([xy, yaw[None]]), state.pose)
     obstacles = _scan(obstacles, truth, pose, spec)
-    return eqx.tree_at(lambda s_: (s_.pose, s_.obstacles), state, (pose, obstacles)), collided
+    # A view the base could not reach counts as failed: without this the same unreachable
+    # view wins again each cycle (the failure of the pick that follows is recorded where the
+    # base stopped, too far from the view to penalise it).
+    failures = state.failures.add(target[:2], moved & stopped)
+    new = eqx.tree_at(
+        lambda s_: (s_.pose, s_.obstacles, s_.failures), state, (pose, obstacles, failures)
+    )
+    return new, collided
 
 
 class PickOutcome(NamedTuple):

@@ -24,6 +24,7 @@ from nbv.mapview import MapView
 __all__ = [
     "EpisodeMetrics",
     "base_collides",
+    "base_overlap",
     "bricks_picked_percent",
     "coverage_percent",
     "displaced",
@@ -79,6 +80,23 @@ def coverage_percent(view: MapView, true_height: Float[Array, "H W"], **kwargs) 
     return jnp.where(total > 0, 100.0 * jnp.sum(covered) / jnp.maximum(total, 1), 100.0)
 
 
+def base_overlap(
+    grid: GroundGrid,
+    true_height: Float[Array, "H W"],
+    xy: Float[Array, "2"],
+    base_radius: float | Array,
+    *,
+    level: float = 0.03,
+) -> Int[Array, ""]:
+    """How many of the base disc's 33 samples at `xy` (centre, 2 rings of 16) stand on the
+    footprint (height above `level`): 0 when the disc is clear."""
+    angles = jnp.linspace(0.0, 2 * jnp.pi, 16, endpoint=False)
+    ring = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
+    offsets = jnp.concatenate([jnp.zeros((1, 2)), 0.5 * base_radius * ring, base_radius * ring])
+    heights = jax.vmap(lambda p: nearest(grid, true_height, p))(xy[None, :] + offsets)
+    return jnp.sum(heights > level).astype(jnp.int32)
+
+
 def base_collides(
     grid: GroundGrid,
     true_height: Float[Array, "H W"],
@@ -87,12 +105,8 @@ def base_collides(
     *,
     level: float = 0.03,
 ) -> Bool[Array, ""]:
-    """Whether the base disc at `xy` overlaps the true pile footprint (centre, 2 rings)."""
-    angles = jnp.linspace(0.0, 2 * jnp.pi, 16, endpoint=False)
-    ring = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
-    offsets = jnp.concatenate([jnp.zeros((1, 2)), 0.5 * base_radius * ring, base_radius * ring])
-    heights = jax.vmap(lambda p: nearest(grid, true_height, p))(xy[None, :] + offsets)
-    return jnp.any(heights > level)
+    """Whether the base disc at `xy` overlaps the true pile footprint (`base_overlap` > 0)."""
+    return base_overlap(grid, true_height, xy, base_radius, level=level) > 0
 
 
 def displaced(

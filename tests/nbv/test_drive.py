@@ -13,8 +13,9 @@ from nbv import status
 from nbv.candidates import Candidates
 from nbv.episode import AgentState, EpisodeSpec, drive
 from nbv.grid import GroundGrid, cell_centres
-from nbv.metrics import base_collides
+from nbv.metrics import base_collides, base_overlap
 from nbv.select import Selection
+from nbv.utility import FailureMemory
 
 GRID = GroundGrid.around([0.0, 0.0], 3.0, 0.1)
 SPEC = EpisodeSpec(grid=GRID)
@@ -49,7 +50,8 @@ def round_trip():
     # From the west, the shortest way round to the east candidate passes north (+0.1 rad).
     start = jnp.array([-1.5, 0.01, 0.0])
     sel = Selection(jnp.int32(0), target, jnp.float32(1.0), jnp.bool_(True), jnp.int32(status.OK))
-    state = AgentState(None, start, None, None, None, None, jnp.zeros(GRID.shape, bool))
+    failures = FailureMemory.empty(SPEC.failure_capacity)
+    state = AgentState(None, start, None, failures, None, None, jnp.zeros(GRID.shape, bool))
     return state, sel, cands
 
 
@@ -71,6 +73,37 @@ def test_laser_stops_the_base_short_of_an_unseen_block(jit):
     xy = np.asarray(cell_centres(GRID))
     block = (np.abs(xy[..., 0] - 0.9) < 0.3) & (np.abs(xy[..., 1] - 0.9) < 0.3)
     assert np.asarray(moved.obstacles)[block].any()
+    # The view it could not reach is remembered as failed (and only with the laser's stop).
+    assert int(moved.failures.count) == 1 and int(blind.failures.count) == 0
+    np.testing.assert_allclose(np.asarray(moved.failures.position[0]), np.asarray(sel.pose[:2]))
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_a_base_on_a_seen_obstacle_can_step_off_it(jit):
+    """A brick that rolled against the base (the laser sees it under the disc) must not pin
+    the base: it moves on along its path, and a base that is clear still stops at a block."""
+    state, sel, cands = round_trip()
+    xy = np.asarray(cell_centres(GRID))
+    rolled = np.hypot(xy[..., 0] + 1.5, xy[..., 1] - 0.2) < 0.15  # under the start disc
+    assert bool(base_collides(GRID, jnp.asarray(rolled, float), state.pose[:2], 0.3, level=0.5))
+    pinned = eqx.tree_at(lambda s: s.obstacles, state, jnp.asarray(rolled))
+    truth = jnp.asarray(np.where(rolled, 0.2, np.asarray(hidden_block())))
+    go = eqx.filter_jit(drive) if jit else drive
+    moved, _ = go(pinned, sel, cands, truth, SPEC)
+    pose = np.asarray(moved.pose)
+    assert np.hypot(*(pose[:2] - np.asarray(state.pose[:2]))) > 0.5  # it got away
+    assert not bool(base_collides(GRID, truth, jnp.asarray(pose[:2]), SPEC.robot.base_radius))
+
+
+def test_base_overlap_counts_disc_samples():
+    flat = jnp.zeros(GRID.shape)
+    assert int(base_overlap(GRID, flat, jnp.zeros(2), 0.3)) == 0
+    full = jnp.ones(GRID.shape)
+    assert int(base_overlap(GRID, full, jnp.zeros(2), 0.3)) == 33
+    half = jnp.asarray(np.where(np.asarray(cell_centres(GRID))[..., 0] > 0.05, 1.0, 0.0))
+    n = int(base_overlap(GRID, half, jnp.zeros(2), 0.3))
+    assert 0 < n < 33
+    assert bool(base_collides(GRID, half, jnp.zeros(2), 0.3)) == (n > 0)
 
 
 def test_no_selection_does_not_move():
