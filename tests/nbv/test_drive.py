@@ -81,7 +81,8 @@ def test_laser_stops_the_base_short_of_an_unseen_block(jit):
 @pytest.mark.parametrize("jit", [False, True])
 def test_a_base_on_a_seen_obstacle_can_step_off_it(jit):
     """A brick that rolled against the base (the laser sees it under the disc) must not pin
-    the base: it moves on along its path, and a base that is clear still stops at a block."""
+    the base: it moves on along its path and ends clear of the true pile. (That a clear base
+    still stops at a block is `test_laser_stops_the_base_short_of_an_unseen_block`.)"""
     state, sel, cands = round_trip()
     xy = np.asarray(cell_centres(GRID))
     rolled = np.hypot(xy[..., 0] + 1.5, xy[..., 1] - 0.2) < 0.15  # under the start disc
