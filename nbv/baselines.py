@@ -7,7 +7,8 @@ integrates every depth frame by ray casting, so voxels of a removed brick are cl
 that now pass through them (the dynamic updates of [17]); the NBV maximises the entropy gradient
 of the map over each candidate's view ([73]). Baseline (2) keeps the map and draws the view at
 random among the valid candidates (RDM). Both read their map through a `MapView` and use the same
-candidates, pick rule, scenes and budgets as ours (`nbv.episode`).
+candidates, pick rule, scenes and budgets as ours (`nbv.episode`), and forget a picked brick's
+voxels as ours forgets its points (`OctoMapMapper.forget_box`).
 
 **From voxels to a `MapView`.** Voxel columns (0.03 m) are grouped by the ground cell holding
 their centre. The height is the top of the highest occupied voxel (0 if none); a voxel column is
@@ -72,6 +73,36 @@ class OctoMapMapper:
         """Integrate an organised cloud ``(H, W, 3)`` with its ``(H, W)`` validity mask."""
         points = np.asarray(points).reshape(-1, 3)
         return self.insert(points[np.asarray(valid).reshape(-1)], origin)
+
+    def forget_box(
+        self,
+        centre: np.ndarray,
+        rotation: np.ndarray,
+        extents: np.ndarray,
+        *,
+        margin: float = 0.03,
+    ) -> int:
+        """Delete the voxels of a picked object (`nbv.gpis_adapter.in_object_box` of their
+        centres: the same rule as ours' map); returns how many were deleted."""
+        from nbv.gpis_adapter import in_object_box
+
+        centre, rotation, extents = (np.asarray(a, float) for a in (centre, rotation, extents))
+        reach = np.abs(rotation) @ (extents / 2) + margin + self.resolution
+        leaves = [
+            leaf.getCoordinate()
+            for leaf in self.tree.begin_leafs_bbx(centre - reach, centre + reach)
+        ]
+        if not leaves:
+            return 0
+        coords = np.asarray(leaves, float)
+        inside = np.asarray(in_object_box(coords, centre, rotation, extents, margin))
+        deleted = 0
+        for c in coords[inside]:
+            node = self.tree.search(c)  # the box iterator does not hand out nodes
+            if node is not None and self.tree.isNodeOccupied(node):
+                self.tree.deleteNode(c, 0)
+                deleted += 1
+        return deleted
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(centres (n, 3), sizes (n,), occupied (n,))`` of every leaf."""

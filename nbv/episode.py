@@ -36,7 +36,10 @@ The pick succeeds when that brick is still present and truly within reach (a bri
 fallen since it was seen); otherwise, or with no known brick in reach, the view is a failure,
 recorded for the failure penalty. Bricks are *known* once seen in a frame (at least
 `min_brick_pixels` pixels of the segmentation: the thesis' AR tags), at the pose they were seen
-at, and forgotten when a pick of them fails.
+at, and forgotten when a pick of them fails. A picked brick's points leave the map with it
+(`EpisodeSpec.forget_picked`, in every method's map): the robot knows what it lifted and from
+where, while the camera's free-space test cannot see past most of a pile's upper layers (see
+`nbv.gpis_adapter.forget_box`). Bricks that fell are left to that test.
 """
 
 from __future__ import annotations
@@ -51,7 +54,13 @@ from jaxtyping import Array, Bool, Float, Int
 
 from nbv import status
 from nbv.candidates import Candidates, CandidateSpec, scene_candidates
-from nbv.gpis_adapter import GPISMapSpec, create_gpis_map, gpis_map_view, update_gpis_map
+from nbv.gpis_adapter import (
+    GPISMapSpec,
+    create_gpis_map,
+    forget_box,
+    gpis_map_view,
+    update_gpis_map,
+)
 from nbv.grid import GroundGrid
 from nbv.laser import LaserSpec, update_obstacles
 from nbv.learn import Decision
@@ -69,6 +78,7 @@ from nbv.utility import (
     brick_reachable,
     utility,
 )
+from scenes._geometry import quat_to_matrix
 from scenes.camera import Camera
 from scenes.model import SceneModel
 from scenes.noise import DepthNoise, add_depth_noise
@@ -83,6 +93,7 @@ __all__ = [
     "EpisodeResult",
     "EpisodeSpec",
     "Frame",
+    "ObjectBox",
     "Stages",
     "drive",
     "accumulate_coverage",
@@ -112,7 +123,10 @@ class EpisodeSpec(eqx.Module):
     `scenes.noise.DepthNoise`, e.g. `scenes.noise.D435`; None: exact depth); `min_move` (m:
     the baselines never pick a candidate this close to where the base stands, see `plan`);
     `laser` (the base's planar scanner, `nbv.laser.LaserSpec`; None: none): the obstacles it
-    has seen join the mapped footprint that candidates and paths keep clear of.
+    has seen join the mapped footprint that candidates and paths keep clear of;
+    `forget_picked` (static: a picked brick's points leave the map with it, every method's map,
+    `nbv.gpis_adapter.forget_box`; False: only the camera's free-space test removes them) and
+    `forget_margin` (m, the box's inflation).
     """
 
     grid: GroundGrid
@@ -132,6 +146,8 @@ class EpisodeSpec(eqx.Module):
     octomap_resolution: float = eqx.field(static=True, default=0.03)
     noise: DepthNoise | None = None
     laser: LaserSpec | None = LaserSpec()
+    forget_picked: bool = eqx.field(static=True, default=True)
+    forget_margin: float | Array = 0.03
 
 
 class AgentState(eqx.Module):
@@ -408,6 +424,15 @@ def drive(
     return new, collided
 
 
+class ObjectBox(NamedTuple):
+    """An object's box in the world: `centre` `float[3]`, world-from-object `rotation`
+    `float[3, 3]`, full `extents` `float[3]` (metres)."""
+
+    centre: Float[Array, "3"]
+    rotation: Float[Array, "3 3"]
+    extents: Float[Array, "3"]
+
+
 class PickOutcome(NamedTuple):
     state: AgentState
     success: Bool[Array, ""]
@@ -415,6 +440,7 @@ class PickOutcome(NamedTuple):
     status: Int[Array, ""]
     falls: Int[Array, ""]
     ok: Bool[Array, ""]
+    box: ObjectBox  # the picked brick where it was grasped (meaningless unless `success`)
 
 
 def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickOutcome:
@@ -439,6 +465,11 @@ def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickO
     )
     new = AgentState(result.state, state.pose, belief, failures, picked, state.initial, obstacles)
     code = jnp.where(choice.valid & ~success, status.NO_REACHABLE_BRICK, choice.status)
+    box = ObjectBox(
+        object_positions(model, sim.qpos)[b],
+        quat_to_matrix(object_quaternions(model, sim.qpos)[b]),
+        model.extents[b],
+    )
     return PickOutcome(
         new,
         success,
@@ -446,6 +477,7 @@ def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickO
         code.astype(jnp.int32),
         falls.astype(jnp.int32),
         result.ok,
+        box,
     )
 
 
@@ -534,6 +566,11 @@ class Stages:
             "update_map": jax.vmap(
                 lambda mp, f: update_gpis_map(mp, f.depth, f.K, f.T_world_cam, s.gpis)
             ),
+            "forget": jax.vmap(
+                lambda mp, box, ok: forget_box(
+                    mp, box.centre, box.rotation, box.extents, ok, margin=s.forget_margin
+                )
+            ),
             "map_view": jax.vmap(lambda mp: gpis_map_view(mp, s.grid)),
             "decision": jax.vmap(lambda v, c, st, t: decision(m, v, c, st, t)),
         }
@@ -588,6 +625,13 @@ class _OctoMaps:
                 jnp.asarray(depth[i]), jnp.asarray(frames.K[i]), jnp.asarray(t)
             )
             m.insert_frame(np.asarray(points), np.asarray(valid), t[:3, 3])
+
+    def forget(self, box: ObjectBox, success) -> None:
+        centre, rotation, extents = (np.asarray(a) for a in box)
+        for i in np.flatnonzero(np.asarray(success)):
+            self.maps[i].forget_box(
+                centre[i], rotation[i], extents[i], margin=float(self.spec.forget_margin)
+            )
 
     def views(self) -> MapView:
         views = [m.view(self.spec.grid) for m in self.maps]
@@ -674,6 +718,14 @@ def run_episodes(
         octo.update(frames)
         return maps, None
 
+    def forget(maps, outcome):
+        if not spec.forget_picked:
+            return maps
+        if octo is None:
+            return stages.forget(maps, outcome.box, outcome.success)
+        octo.forget(outcome.box, outcome.success)
+        return maps
+
     def view_of(maps):
         if octo is None:
             return stages.map_view(maps)
@@ -719,6 +771,7 @@ def run_episodes(
         state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))
         outcome = stages.pick(state)
         state = outcome.state
+        maps = forget(maps, outcome)
         frames, sensor_key = look(state, sensor_key)
         maps, _ = update(maps, frames)
         state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))

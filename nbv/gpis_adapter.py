@@ -4,6 +4,13 @@
 - `update_gpis_map`: one depth frame fused into the map (`gpis_jax.fusion.integrate`: mapped
   points the frame sees through are removed first, the dynamic part, then the frame's points
   are merged and their clusters refitted);
+- `forget_box`: the points of an object the robot has picked removed from the map. The camera
+  under the arm cannot carve out everything a pick took away: a mapped point is removed only when
+  a pixel's ray measures a surface behind it, and from a camera 0.6 m high a ray through a point
+  of the pile's upper layers runs on over the ground past the sensor's range (no return, so the
+  test abstains). The robot knows what it picked and where (the grasp, the brick's tag), so the
+  points inside that brick's box leave the map with it (the green training points of the
+  removed object in Fig. 4.1);
 - `gpis_map_view`: the map's `MapView` on a ground grid. The top surface of each ground cell is
   the highest mapped (non-virtual) surface point over it, 0 where there is none; at that surface
   point the map is queried (`gpis_jax.map.query_map`) for its variance, normalised by the kernel's
@@ -16,11 +23,11 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 from gpis_jax.fusion import FusionConfig, integrate
 from gpis_jax.kernels import Matern32
-from gpis_jax.map import ClassicField, GPISMap, create_map, query_map
+from gpis_jax.map import ClassicField, GPISMap, create_map, query_map, remove_points
 from nbv.grid import GroundGrid, cell_centres
 from nbv.mapview import MapView
 
@@ -28,6 +35,8 @@ __all__ = [
     "GPISMapSpec",
     "create_gpis_map",
     "empty_view",
+    "forget_box",
+    "in_object_box",
     "gpis_map_view",
     "update_gpis_map",
 ]
@@ -86,6 +95,47 @@ def update_gpis_map(
         m, depth.astype(dtype), K.astype(dtype), t_world_cam.astype(dtype), config=spec.fusion
     )
     return m
+
+
+def in_object_box(
+    points: Float[Array, "N 3"],
+    centre: Float[Array, "3"],
+    rotation: Float[Array, "3 3"],
+    extents: Float[Array, "3"],
+    margin: float | Array = 0.03,
+) -> Bool[Array, " N"]:
+    """World `points` on or inside an object's box, but not on what it rested on.
+
+    A point ``p`` belongs to the box of centre ``c``, world-from-object `rotation` ``R`` and full
+    `extents` ``e`` when ``|Rᵀ(p - c)|_i ≤ e_i / 2 + margin`` on every axis (`margin` takes in
+    the measurement noise and the map's leaf voxels), unless it lies within `margin` above the
+    box's lowest point, ``p_z < c_z - h + margin`` with ``h = Σ_i |R_{zi}| e_i / 2`` the box's
+    vertical half-height: there the top of the brick below (or the ground) was measured, which
+    stays when this one is lifted off it.
+    """
+    half = extents / 2
+    local = (points - centre[None]) @ rotation  # rows: Rᵀ(p - c)
+    inside = jnp.all(jnp.abs(local) <= (half + margin)[None], axis=-1)
+    bottom = centre[2] - jnp.sum(jnp.abs(rotation[2]) * half)
+    return inside & (points[:, 2] >= bottom + margin)
+
+
+def forget_box(
+    m: GPISMap,
+    centre: Float[Array, "3"],
+    rotation: Float[Array, "3 3"],
+    extents: Float[Array, "3"],
+    forget: Bool[Array, ""],
+    *,
+    margin: float | Array = 0.03,
+) -> GPISMap:
+    """The map without its points in the object's box (`in_object_box`), if `forget` (else
+    unchanged); the clusters that lose points are refitted."""
+    dtype = m.dtype
+    inside = in_object_box(
+        m.points, centre.astype(dtype), rotation.astype(dtype), extents.astype(dtype), margin
+    )
+    return remove_points(m, inside & m.valid & forget)
 
 
 def _top_surface(m: GPISMap, grid: GroundGrid) -> Float[Array, "H W"]:

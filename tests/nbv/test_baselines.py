@@ -64,3 +64,22 @@ def test_frontier_baseline_weights_and_discrete_gradient():
     g = np.asarray(grid_gradient_norm(step, 0.1))
     np.testing.assert_allclose(g[:, 4:6], 5.0)  # central difference of a unit step, per metre
     assert np.all(g[:, :4] == 0) and np.all(g[:, 6:] == 0)
+
+
+def test_forget_box_deletes_the_voxels_the_gpis_rule_takes():
+    pytest.importorskip("pyoctomap")
+    from nbv.gpis_adapter import in_object_box
+
+    m = OctoMapMapper(0.03)
+    m.insert(scan(True), SENSOR)
+    centres, _, occupied = m.voxels()
+    centre, rotation, extents = np.array([0.0, 0.0, 0.1]), np.eye(3), np.array([0.6, 0.2, 0.2])
+    rule = np.asarray(in_object_box(centres[occupied], centre, rotation, extents, 0.03))
+    deleted = m.forget_box(centre, rotation, extents, margin=0.03)
+    assert deleted == int(rule.sum()) > 0
+    after, _, still = m.voxels()
+    kept = {tuple(np.round(c, 4)) for c in after[still]}
+    expected = {tuple(np.round(c, 4)) for c in centres[occupied][~rule]}
+    assert kept == expected
+    height = np.asarray(m.view(GRID).height)
+    assert height.max() < 0.05  # the box top went; the ground beside it stays

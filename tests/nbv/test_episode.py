@@ -8,7 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -90,7 +92,9 @@ def test_baselines_run_on_the_same_stages(case, ours):
 
 SHARDED = """
 import json, sys
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 import numpy as np
@@ -145,3 +149,44 @@ def test_sharded_batch_matches_unsharded(ours, tmp_path):
             np.testing.assert_allclose(value, expected[name], rtol=1e-9, atol=1e-9, err_msg=name)
         else:
             np.testing.assert_array_equal(value, expected[name], err_msg=name)
+
+
+def test_a_pick_takes_the_brick_out_of_the_map(case):
+    """After a pick the map holds no point in the picked brick's box, where it was grasped."""
+    from nbv.episode import _empty_maps, init_agent
+    from nbv.gpis_adapter import in_object_box
+    from nbv.utility import UtilityWeights
+    from scenes.physics import object_positions
+
+    stages, sims, start = case
+    spec, model = stages.spec, stages.model
+    sims, start = jax.tree.map(lambda a: a[:1], sims), start[:1]  # the reference batch shape
+    state = jax.vmap(lambda s, p: init_agent(model, s, p, spec))(sims, start)
+    maps = _empty_maps(spec, 1, start.dtype)
+    keys = jax.random.split(jax.random.PRNGKey(3), 1)
+    frames = stages.observe(state.sim, state.pose, keys)
+    maps = stages.update_map(maps, frames)
+    state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))
+    weights = jax.tree.map(lambda w: jnp.full((1,), w, start.dtype), UtilityWeights())
+    selection, cands, _ = stages.plan(stages.map_view(maps), state, weights)
+    state, _ = stages.drive(state, selection, cands, stages.true_height(state.sim))
+    outcome = stages.pick(state)
+    assert bool(outcome.success[0])
+    b = int(outcome.brick[0])
+    np.testing.assert_allclose(
+        np.asarray(outcome.box.centre[0]), np.asarray(object_positions(model, state.sim.qpos[0]))[b]
+    )
+    np.testing.assert_allclose(np.asarray(outcome.box.extents[0]), np.asarray(model.extents)[b])
+    box = jax.tree.map(lambda a: a[0], outcome.box)
+    one = jax.tree.map(lambda a: a[0], maps)
+
+    def in_box(m):
+        return np.asarray(in_object_box(m.points, *box, spec.forget_margin) & m.valid)
+
+    assert in_box(one).sum() > 0  # the camera had seen the brick
+    forgotten = stages.forget(maps, outcome.box, outcome.success)
+    after = jax.tree.map(lambda a: a[0], forgotten)
+    assert in_box(after).sum() == 0
+    np.testing.assert_array_equal(np.asarray(after.valid), np.asarray(one.valid & ~in_box(one)))
+    kept = stages.forget(maps, outcome.box, jnp.zeros(1, bool))
+    np.testing.assert_array_equal(np.asarray(kept.valid), np.asarray(maps.valid))

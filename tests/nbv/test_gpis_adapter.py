@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from gpis_jax.map import query_map
-from nbv.gpis_adapter import GPISMapSpec, create_gpis_map, gpis_map_view, update_gpis_map
+from nbv.gpis_adapter import (
+    GPISMapSpec,
+    create_gpis_map,
+    forget_box,
+    gpis_map_view,
+    in_object_box,
+    update_gpis_map,
+)
 from nbv.grid import GroundGrid, cell_centres
 
 GRID = GroundGrid.around([0.0, 0.0], 1.0, 0.1)
@@ -83,3 +90,85 @@ def test_dynamic_update_clears_the_removed_box(maps):
     assert before.max() > 0.15
     assert after.max() < 0.05
     assert int(cleared.num_points) > 0
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_object_box_takes_the_brick_but_not_what_it_rested_on(jit):
+    # A 0.4 x 0.2 x 0.1 brick lying on another, turned 30 degrees about z.
+    rotation = yaw_rotation(np.pi / 6)
+    centre = np.array([0.3, -0.2, 0.15])
+    extents = np.array([0.4, 0.2, 0.1])
+    fn = jax.jit(in_object_box) if jit else in_object_box
+
+    def world(local):  # object-frame points to the world
+        return centre + np.asarray(local, float) @ rotation.T
+
+    points = world(
+        [
+            [0.0, 0.0, 0.05],  # the top face: taken
+            [0.19, 0.09, 0.02],  # near a corner of the top: taken
+            [0.21, 0.0, 0.0],  # a side face point measured 1 cm out: taken
+            [0.0, 0.0, 0.1],  # 5 cm above the top: kept
+            [0.0, 0.0, -0.05],  # the top of the brick below: kept
+            [0.0, 0.17, 0.05],  # the top of a neighbour 7 cm beside it: kept
+        ]
+    )
+    got = np.asarray(
+        fn(
+            jnp.asarray(points),
+            jnp.asarray(centre),
+            jnp.asarray(rotation),
+            jnp.asarray(extents),
+            0.03,
+        )
+    )
+    np.testing.assert_array_equal(got, [True, True, True, False, False, False])
+    # Turning the whole scene about z changes nothing.
+    turn = yaw_rotation(1.1)
+    again = np.asarray(
+        fn(
+            jnp.asarray(points @ turn.T),
+            jnp.asarray(turn @ centre),
+            jnp.asarray(turn @ rotation),
+            jnp.asarray(extents),
+            0.03,
+        )
+    )
+    np.testing.assert_array_equal(again, got)
+
+
+def test_object_box_of_a_brick_on_its_side_keeps_its_support():
+    # Rolled 90 degrees about x: 0.2 m tall; its lowest point is 0.1 below the centre.
+    rotation = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    centre = np.array([0.0, 0.0, 0.1])
+    points = np.array([[0.0, 0.0, 0.2], [0.0, 0.0, 0.01], [0.0, 0.0, 0.05]])
+    got = in_object_box(
+        jnp.asarray(points),
+        jnp.asarray(centre),
+        jnp.asarray(rotation),
+        jnp.asarray([0.4, 0.2, 0.1]),
+        0.03,
+    )
+    np.testing.assert_array_equal(np.asarray(got), [True, False, True])
+
+
+def test_forget_box_removes_the_picked_box_only_when_asked(maps):
+    with_box, _, view_of = maps
+    forget = jax.jit(forget_box)
+    box = (jnp.asarray([0.0, 0.0, 0.1]), jnp.eye(3), jnp.asarray([0.4, 0.4, 0.2]))
+    gone = forget(with_box, *box, jnp.asarray(True))
+    kept = forget(with_box, *box, jnp.asarray(False))
+    np.testing.assert_array_equal(np.asarray(kept.valid), np.asarray(with_box.valid))
+    before, after = np.asarray(view_of(with_box).height), np.asarray(view_of(gone).height)
+    assert before.max() > 0.15 and after.max() < 0.03
+    # Only the box's points went: the ground (mapped around it) stays.
+    lost = np.asarray(with_box.valid & ~gone.valid)
+    assert lost.any()
+    assert np.all(np.asarray(with_box.points)[lost, 2] > 0.03)
+    ground = np.asarray(with_box.valid) & (np.asarray(with_box.points)[:, 2] < 0.03)
+    assert np.all(np.asarray(gone.valid)[ground])
