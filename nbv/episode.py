@@ -78,7 +78,7 @@ from nbv.utility import (
     brick_reachable,
     utility,
 )
-from scenes._geometry import quat_to_matrix
+from scenes import quat_to_matrix
 from scenes.camera import Camera
 from scenes.model import SceneModel
 from scenes.noise import DepthNoise, add_depth_noise
