@@ -17,6 +17,18 @@ behind the camera, outside the image, occluded (`z ≥ D`), or within the margin
 surface are kept. Removal happens in the same update that integrates the frame
 (`gpis_jax.fusion.integrate`), before the frame's own points are added.
 
+*Rays without a return, over known ground (optional, `ground_z`).* A camera low beside a pile
+sees its upper layers against the sky or against ground beyond its range: those rays return
+nothing, the test abstains, and what was lifted off the top stays mapped. Where the scene
+stands on a known ground plane ``z = ground_z`` (world), a ray without a return crossed free
+space at least until it would have met that plane, or until `max_depth`, whichever is nearer:
+nothing within range lay on it (a surface there would have returned). So with `ground_z` set,
+a pixel without a return counts as having measured ``D = min(s, max_depth)``, with ``s`` the
+z-depth at which its ray meets the plane (``max_depth`` for a ray that never does), and the
+window's minimum runs over measured and such pixels alike (past the image border it still
+abstains). A sensor dropout on a real surface (a grazing face) is then taken for free space:
+with a window of one pixel, it takes a 3 x 3 patch of dropouts to do so.
+
 **Virtual wall (Liu et al., RA-L 2021).** Away from its training points a GPIS reverts to its
 prior mean, which reads as free space: the occluded space behind an object and the space outside
 the camera frustum would look empty. The virtual wall closes the observed free space with
@@ -67,20 +79,26 @@ from gpis_jax._camera import (
     to_world,
 )
 
-__all__ = ["VirtualWall", "free_space_test", "min_depth_window", "virtual_wall"]
+__all__ = ["VirtualWall", "free_space_test", "ground_fill", "min_depth_window", "virtual_wall"]
 
 # 4-neighbours (dv, du): right, left, down, up.
 _NEIGHBOURS = ((0, 1), (0, -1), (1, 0), (-1, 0))
 
 
 def min_depth_window(
-    depth: Float[Array, "H W"], valid: Bool[Array, "H W"], window: int
+    depth: Float[Array, "H W"],
+    valid: Bool[Array, "H W"],
+    window: int,
+    fill: Float[Array, "H W"] | None = None,
 ) -> Float[Array, "H W"]:
     """The smallest depth over each `(2 window + 1)²` neighbourhood; 0 if any pixel there (or
-    past the image border) has no return, so that the free-space test abstains."""
+    past the image border) has no return, so that the free-space test abstains. With `fill`
+    (positive, or 0 to abstain), a pixel without a return counts as having measured `fill`
+    (the module docstring's rays over known ground)."""
+    d = jnp.where(valid, depth, 0 if fill is None else fill)
     if window == 0:
-        return jnp.where(valid, depth, 0)
-    d = jnp.pad(jnp.where(valid, depth, 0), window, constant_values=0)
+        return d
+    d = jnp.pad(d, window, constant_values=0)
     size = 2 * window + 1
     # A min over the window in which any 0 wins: the min of the depths, forced to 0 by a max
     # over the invalid indicator.
@@ -106,6 +124,7 @@ def free_space_test(
     window: int = 1,
     min_depth: ArrayLike = 0.0,
     max_depth: ArrayLike = jnp.inf,
+    ground_z: ArrayLike | None = None,
 ) -> Bool[Array, " N"]:
     """Which mapped points the depth image shows to lie in free space (module docstring).
 
@@ -118,6 +137,8 @@ def free_space_test(
     - `margin` (metres) and `relative` (fraction of the measured depth): how far in front of
         the measured surface a point must lie to be removed.
     - `window`: static pixel radius of the neighbourhood whose smallest depth is compared.
+    - `ground_z`: height of a known ground plane (world z, metres): pixels without a return
+        then count as free up to it or to `max_depth` (module docstring). None: they abstain.
 
     **Returns:** `bool[N]`, True for valid points to remove.
     """
@@ -129,20 +150,45 @@ def free_space_test(
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
     return _free_test(points, jnp.asarray(valid, bool), depth, K, T, margin, relative, window,
-                      min_depth, max_depth)
+                      min_depth, max_depth, ground_z)
 
 
 @eqx.filter_jit
-def _free_test(points, valid, depth, K, T, margin, relative, window, min_depth, max_depth):
+def _free_test(points, valid, depth, K, T, margin, relative, window, min_depth, max_depth,
+               ground_z):
     _, ok = backproject(depth, K, min_depth=min_depth, max_depth=max_depth)
     dtype = points.dtype
     margin, relative = jnp.asarray(margin, dtype), jnp.asarray(relative, dtype)
-    return _free(points, valid, depth, ok, K, T, margin, relative, window)
+    fill = None
+    if ground_z is not None:
+        fill = ground_fill(K, T, depth.shape, jnp.asarray(ground_z, dtype),
+                           jnp.asarray(max_depth, dtype))
+    return _free(points, valid, depth, ok, K, T, margin, relative, window, fill)
 
 
-def _free(points, valid, depth, depth_ok, K, T, margin, relative, window):
+def ground_fill(
+    K: Float[Array, "3 3"],
+    T: Float[Array, "4 4"],
+    shape: tuple[int, int],
+    ground_z: Float[Array, ""],
+    max_depth: Float[Array, ""],
+) -> Float[Array, "H W"]:
+    """Per pixel, the z-depth ``min(s, max_depth)`` up to which a ray without a return crossed
+    free space over the ground plane ``z = ground_z`` (module docstring); 0 (abstain) for a
+    camera at or below the plane, or where `max_depth` is not finite and the ray never meets
+    the plane."""
+    rays = rotate_to_world(T, pixel_rays(K, shape))  # unit camera z: s is the z-depth
+    down = rays[..., 2]
+    height = T[2, 3] - ground_z
+    meets = down < 0
+    s = height / jnp.where(meets, -down, 1.0)
+    fill = jnp.where(meets, jnp.minimum(s, max_depth), max_depth)
+    return jnp.where((height > 0) & jnp.isfinite(fill), fill, 0.0)
+
+
+def _free(points, valid, depth, depth_ok, K, T, margin, relative, window, fill=None):
     h, w = depth.shape
-    dmin = min_depth_window(depth, depth_ok, window)
+    dmin = min_depth_window(depth, depth_ok, window, fill)
     p_cam = to_camera(T, points)
     uv, front = project(K, p_cam, min_z=jnp.asarray(1e-6, points.dtype))
     pix = jnp.round(uv)

@@ -47,7 +47,7 @@ from gpis_jax._camera import (
     shift,
     to_world,
 )
-from gpis_jax.dynamic import _free, _virtual_wall
+from gpis_jax.dynamic import _free, _virtual_wall, ground_fill
 from gpis_jax.map import GPISMap, _remove, insert_points, refit
 
 __all__ = [
@@ -64,6 +64,10 @@ __all__ = [
 def _scalar(value):
     """Numbers as arrays (traced under `jit`) without touching a device at import time."""
     return value if isinstance(value, jax.Array) else np.asarray(value, float)
+
+
+def _optional_scalar(value):
+    return None if value is None else _scalar(value)
 
 
 def _flag(value):
@@ -96,7 +100,9 @@ class FusionConfig(eqx.Module):
         (`gpis_jax.map.insert_points`).
     - `remove`: run the free-space removal test (False: static fusion, as GPisMap);
         `margin`, `relative`, `window` (static): its tolerance and pixel window
-        (`gpis_jax.dynamic`).
+        (`gpis_jax.dynamic`); `ground_z`: a known ground plane's height, over which rays
+        without a return count as free up to the plane or `max_depth` (None: they abstain;
+        `gpis_jax.dynamic`).
     - `wall` (static): add virtual-wall points; `wall_noise`, `wall_grad_noise`: their noise
         variances (30 times a real point's, so that the wall reads as an uncertain surface);
         `wall_min_gap`, `wall_near` and (static) `wall_stride`, `wall_edges`, `wall_samples`,
@@ -115,6 +121,7 @@ class FusionConfig(eqx.Module):
     margin: Float[Array, ""] = eqx.field(default=0.01, converter=_scalar)
     relative: Float[Array, ""] = eqx.field(default=0.01, converter=_scalar)
     window: int = eqx.field(default=1, static=True)
+    ground_z: Float[Array, ""] | None = eqx.field(default=None, converter=_optional_scalar)
     wall: bool = eqx.field(default=False, static=True)
     wall_noise: Float[Array, ""] = eqx.field(default=3e-2, converter=_scalar)
     wall_grad_noise: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
@@ -244,9 +251,14 @@ def _integrate(m: GPISMap, depth, K, T, config: FusionConfig):
     dtype = m.dtype
     T = check_pose(T, dtype)
     obs, depth_ok = _observe(depth, K, T, config)
+    fill = None
+    if config.ground_z is not None:
+        fill = ground_fill(
+            K, T, depth.shape, config.ground_z.astype(dtype), config.max_depth.astype(dtype)
+        )
     gone = _free(
         m.points, m.valid, depth, depth_ok, K, T, config.margin.astype(dtype),
-        config.relative.astype(dtype), config.window,
+        config.relative.astype(dtype), config.window, fill,
     ) & config.remove
     removed = jnp.sum(gone, dtype=jnp.int32)
     m = _remove(m, gone)
@@ -302,7 +314,8 @@ def integrate(
 
     - `m`: the map (`gpis_jax.map.create_map`).
     - `depth`: `float[H, W]` z-depth in metres; 0, NaN, inf or out-of-range pixels are no
-        returns. An empty frame (no return at all) changes nothing.
+        returns. An empty frame (no return at all) changes nothing, unless `config.ground_z` is
+        set (then its rays cleared free space over the ground).
     - `K`: `float[3, 3]` intrinsics; `T_world_cam`: `float[4, 4]` camera-to-world pose. A
         non-finite pose is a clear error (eagerly, or at run time under `jit`).
     - `config`: `FusionConfig` (default: `FusionConfig()`).

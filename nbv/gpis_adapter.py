@@ -47,7 +47,9 @@ class GPISMapSpec(eqx.Module):
 
     **Fields:** `cell` (cluster cell side, m), `leaf_per_cell`, `max_points`, `max_clusters`,
     `cluster_points`, `query_block` (capacities, static); `scale` (Matern-3/2 length scale, m);
-    `height` (top of the mapped box, m); `fusion` (`gpis_jax.fusion.FusionConfig`).
+    `height` (top of the mapped box, m); `fusion` (`gpis_jax.fusion.FusionConfig`; by
+    default rays without a return clear the space over the ground plane z = 0 up to the
+    sensor's 3.5 m range, `gpis_jax.dynamic`).
     """
 
     cell: float = eqx.field(static=True, default=0.2)
@@ -58,7 +60,8 @@ class GPISMapSpec(eqx.Module):
     query_block: int = eqx.field(static=True, default=8)
     scale: float = eqx.field(static=True, default=0.1)
     height: float = eqx.field(static=True, default=1.2)
-    fusion: FusionConfig = FusionConfig(max_depth=3.5)
+    # The piles stand on flat ground at z = 0: rays without a return cleared the space above it.
+    fusion: FusionConfig = FusionConfig(max_depth=3.5, ground_z=0.0)
 
 
 def create_gpis_map(grid: GroundGrid, spec: GPISMapSpec | None = None, dtype=None) -> GPISMap:

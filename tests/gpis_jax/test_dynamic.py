@@ -3,18 +3,36 @@ brick, static fusion keeping it (GPisMap), and the virtual wall's geometry and e
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import pytest
 from scene_fixtures import BRICK, PILE, PILE_VIEW, SHAPE, K, ask, new_map, pile_frames
 
-from gpis_jax.dynamic import free_space_test, virtual_wall
+from gpis_jax.dynamic import free_space_test, ground_fill, virtual_wall
 from gpis_jax.fusion import FusionConfig, integrate
+from gpis_jax.map import add_points
 from paper_figs._analytic_scenes import Box, Ground, Scene, look_at, render_depth, sdf
 
 
-def free_space_oracle(points, depth, T, margin, relative, window):
-    """The removal rule, point by point."""
+def ground_fill_oracle(T, shape, ground_z, max_depth):
+    """Per pixel, where its ray meets the plane z = ground_z (z-depth), capped at max_depth."""
+    h, w = shape
+    out = np.zeros(shape)
+    for v in range(h):
+        for u in range(w):
+            ray = T[:3, :3] @ np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
+            s = (ground_z - T[2, 3]) / ray[2] if ray[2] < 0 else np.inf
+            out[v, u] = min(s, max_depth)
+    return out
+
+
+def free_space_oracle(points, depth, T, margin, relative, window, fill=None):
+    """The removal rule, point by point (`fill`: the depth a pixel without a return counts as)."""
     h, w = depth.shape
     ok = np.isfinite(depth) & (depth > 0)
+    if fill is not None:
+        depth, ok = np.where(ok, depth, fill), np.ones(depth.shape, bool)
     out = []
     for p in points:
         c = T[:3, :3].T @ (p - T[:3, 3])
@@ -28,8 +46,11 @@ def free_space_oracle(points, depth, T, margin, relative, window):
             continue
         rows = range(v - window, v + window + 1)
         cols = range(u - window, u + window + 1)
-        patch = [depth[r, q] if 0 <= r < h and 0 <= q < w and ok[r, q] else 0.0
-                 for r in rows for q in cols]
+        patch = [
+            depth[r, q] if 0 <= r < h and 0 <= q < w and ok[r, q] else 0.0
+            for r in rows
+            for q in cols
+        ]
         d = min(patch)
         out.append(d > 0 and c[2] < d - (margin + relative * d))
     return np.array(out)
@@ -45,11 +66,87 @@ def test_free_space_test_matches_a_pointwise_oracle():
     points[:20] = T[:3, 3] - 0.1 * T[:3, 2]  # behind the camera
     valid = rng.random(400) < 0.9
     for window in (0, 1):
-        got = free_space_test(points, valid, depth, K, T, margin=0.02, relative=0.01,
-                              window=window)
+        got = free_space_test(points, valid, depth, K, T, margin=0.02, relative=0.01, window=window)
         want = free_space_oracle(points, depth, T, 0.02, 0.01, window) & valid
         np.testing.assert_array_equal(got, want)
         assert 20 < want.sum() < 380
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_ground_fill_is_where_each_ray_meets_the_ground(jit):
+    fn = jax.jit(ground_fill, static_argnums=2) if jit else ground_fill
+    T = look_at((0.1, -0.6, 0.3), (0.0, 0.4, 0.25))  # a low camera, looking almost level
+    got = np.asarray(fn(jnp.asarray(K), jnp.asarray(T), SHAPE, jnp.asarray(0.0), jnp.asarray(3.5)))
+    want = ground_fill_oracle(T, SHAPE, 0.0, 3.5)
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    assert (want < 3.5).any() and (want == 3.5).any()  # rays meet the ground; others not in range
+    below = np.asarray(
+        fn(jnp.asarray(K), jnp.asarray(T), SHAPE, jnp.asarray(0.5), jnp.asarray(3.5))
+    )
+    assert np.all(below == 0)  # a camera below the plane: abstain everywhere
+    endless = np.asarray(
+        fn(jnp.asarray(K), jnp.asarray(T), SHAPE, jnp.asarray(0.0), jnp.asarray(np.inf))
+    )
+    meets = np.isfinite(ground_fill_oracle(T, SHAPE, 0.0, np.inf))
+    np.testing.assert_array_equal(endless > 0, meets)  # rays that never meet it: abstain
+
+
+def test_free_space_test_over_known_ground_matches_the_oracle():
+    rng = np.random.default_rng(1)
+    T = look_at((0.1, -0.6, 0.3), (0.0, 0.4, 0.25))
+    depth = np.where(rng.random(SHAPE) < 0.5, 0.0, 0.8)  # half the pixels without a return
+    depth[:, : SHAPE[1] // 2] = 0.0  # and a large patch with none at all
+    points = T[:3, 3] + rng.uniform(-1.5, 1.5, (600, 3)) + np.array([0.0, 1.5, 0.0])
+    valid = np.ones(600, bool)
+    fill = ground_fill_oracle(T, SHAPE, 0.0, 3.5)
+    for window in (0, 1):
+        got = free_space_test(
+            points,
+            valid,
+            depth,
+            K,
+            T,
+            margin=0.02,
+            relative=0.01,
+            window=window,
+            max_depth=3.5,
+            ground_z=0.0,
+        )
+        want = free_space_oracle(points, depth, T, 0.02, 0.01, window, fill=fill)
+        np.testing.assert_array_equal(np.asarray(got), want)
+        # Without the ground, the test abstains wherever a window lacks a return.
+        plain = free_space_test(
+            points, valid, depth, K, T, margin=0.02, relative=0.01, window=window, max_depth=3.5
+        )
+        assert np.all(np.asarray(plain) <= want) and want.sum() > np.asarray(plain).sum() + 20
+
+
+def test_rays_into_the_sky_clear_a_lifted_top_over_known_ground():
+    # A camera 0.1 m up looks level at where the top of a pile was, 1 m away; after the lift its
+    # rays there meet nothing within 3.5 m. Points on the old top go only with the ground known;
+    # a point below the ground, past where its ray meets the ground, stays.
+    T = look_at((0.0, -1.0, 0.1), (0.0, 0.0, 0.1))
+    top = np.array([[x, 0.0, z] for x in (-0.1, 0.0, 0.1) for z in (0.15, 0.2, 0.24)])
+    buried = np.array([[0.0, 0.25, -0.05]])  # its ray meets the ground 0.83 m out
+    points = np.concatenate([top, buried])
+    valid = np.ones(len(points), bool)
+    sky = np.zeros(SHAPE)
+    known = np.asarray(free_space_test(points, valid, sky, K, T, max_depth=3.5, ground_z=0.0))
+    np.testing.assert_array_equal(known, [True] * 9 + [False])
+    assert not np.asarray(free_space_test(points, valid, sky, K, T, max_depth=3.5)).any()
+    # And in a map update, through `FusionConfig.ground_z`.
+    m = add_points(
+        new_map(),
+        points,
+        np.tile([0.0, 0.0, 1.0], (len(points), 1)),
+        np.full(len(points), 1e-4),
+        np.full(len(points), 1e-3),
+    )
+    assert int(m.num_points) == 10
+    m2, stats = integrate(m, sky, K, T, config=FusionConfig(max_depth=3.5, ground_z=0.0))
+    assert int(stats.removed) == 9 and int(m2.num_points) == 1
+    _, plain = integrate(m, sky, K, T, config=FusionConfig(max_depth=3.5))
+    assert int(plain.removed) == 0
 
 
 def test_lifting_a_brick_removes_exactly_its_points_in_the_same_update():
@@ -112,8 +209,13 @@ def test_virtual_wall_points_lie_on_edge_rays_between_the_two_depths():
     z_edge = depth[v, u]
     assert np.all(c[:, 2] > z_edge)
     # The wall lies in space the frame did not observe: behind its edge pixel's surface.
-    assert not np.any(np.asarray(free_space_test(p, np.ones(len(p), bool), depth, K, BOX_VIEW,
-                                                 margin=0.0, relative=0.0, window=0)))
+    assert not np.any(
+        np.asarray(
+            free_space_test(
+                p, np.ones(len(p), bool), depth, K, BOX_VIEW, margin=0.0, relative=0.0, window=0
+            )
+        )
+    )
     # The numpy count of foreground edge pixels (4-neighbours, step > max_slope z / f and
     # > min_gap).
     z = np.where(depth > 0, depth, 0)
