@@ -8,7 +8,11 @@ that now pass through them (the dynamic updates of [17]); the NBV maximises the 
 of the map over each candidate's view ([73]). Baseline (2) keeps the map and draws the view at
 random among the valid candidates (RDM). Both read their map through a `MapView` and use the same
 candidates, pick rule, scenes and budgets as ours (`nbv.episode`), and forget a picked brick's
-voxels as ours forgets its points (`OctoMapMapper.forget_box`).
+voxels as ours forgets its points (`OctoMapMapper.forget_box`). Where ours lets a ray without a
+return clear the space over the known ground (`gpis_jax.dynamic`, `GPISMapSpec.fusion`), the
+OctoMap clears the rays whose range stays above the ground (`OctoMapMapper.clear_rays`); a ray
+that would have met the ground within range and returned nothing (a dropout) clears nothing
+there.
 
 **From voxels to a `MapView`.** Voxel columns (0.03 m) are grouped by the ground cell holding
 their centre. The height is the top of the highest occupied voxel (0 if none); a voxel column is
@@ -73,6 +77,16 @@ class OctoMapMapper:
         """Integrate an organised cloud ``(H, W, 3)`` with its ``(H, W)`` validity mask."""
         points = np.asarray(points).reshape(-1, 3)
         return self.insert(points[np.asarray(valid).reshape(-1)], origin)
+
+    def clear_rays(self, origin: np.ndarray, directions: np.ndarray) -> int:
+        """Clear free space along rays that returned nothing within range (``(N, 3)`` world
+        directions from sensor `origin`): their end points lie past `max_range`, so OctoMap
+        truncates them there and marks nothing occupied."""
+        directions = np.asarray(directions, np.float64).reshape(-1, 3)
+        if len(directions) == 0:
+            return 0
+        unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+        return self.insert(np.asarray(origin, float) + 2 * self.max_range * unit, origin)
 
     def forget_box(
         self,

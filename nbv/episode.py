@@ -619,12 +619,15 @@ class _OctoMaps:
         from nbv.robot import depth_to_world
 
         depth = np.asarray(frames.depth)
+        fusion = self.spec.gpis.fusion
         for i, m in enumerate(self.maps):
             t = np.asarray(frames.T_world_cam[i])
             points, valid = depth_to_world(
                 jnp.asarray(depth[i]), jnp.asarray(frames.K[i]), jnp.asarray(t)
             )
             m.insert_frame(np.asarray(points), np.asarray(valid), t[:3, 3])
+            if fusion.ground_z is not None:  # as ours: rays with no return over known ground
+                m.clear_rays(t[:3, 3], _sky_rays(depth[i], frames.K[i], t, fusion))
 
     def forget(self, box: ObjectBox, success) -> None:
         centre, rotation, extents = (np.asarray(a) for a in box)
@@ -636,6 +639,22 @@ class _OctoMaps:
     def views(self) -> MapView:
         views = [m.view(self.spec.grid) for m in self.maps]
         return jax.tree.map(lambda *a: jnp.stack(a), *views)
+
+
+def _sky_rays(depth, K, T, fusion) -> np.ndarray:
+    """World directions of the pixels without a return whose ray stays above the ground within
+    the sensor's range (`gpis_jax.dynamic.ground_fill` reaches `max_depth`)."""
+    from gpis_jax.dynamic import ground_fill
+
+    K, T = np.asarray(K, float), np.asarray(T, float)
+    max_depth = float(fusion.max_depth)
+    fill = np.asarray(
+        ground_fill(jnp.asarray(K), jnp.asarray(T), depth.shape, float(fusion.ground_z), max_depth)
+    )
+    none = ~((depth > float(fusion.min_depth)) & (depth < max_depth)) & (fill >= max_depth)
+    v, u = np.nonzero(none)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], -1)
+    return rays @ T[:3, :3].T
 
 
 def _place(tree, sharding):

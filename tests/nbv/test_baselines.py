@@ -83,3 +83,21 @@ def test_forget_box_deletes_the_voxels_the_gpis_rule_takes():
     assert kept == expected
     height = np.asarray(m.view(GRID).height)
     assert height.max() < 0.05  # the box top went; the ground beside it stays
+
+
+def test_rays_without_a_return_clear_the_lifted_box():
+    pytest.importorskip("pyoctomap")
+    m = OctoMapMapper(0.03, max_range=3.5)
+    m.insert(scan(True), SENSOR)
+    assert np.asarray(m.view(GRID).height).max() > 0.15
+    # Level rays, 0.2 m up (the box top's voxels span 0.18-0.21 m), from beside the box.
+    origin = np.array([-1.5, 0.0, 0.195])
+    y = np.linspace(-0.4, 0.4, 81)  # fanning out: they span |y| < 0.19 where the box begins
+    targets = np.stack([np.full_like(y, 1.0), y, np.full_like(y, 0.195)], -1)
+    for _ in range(3):  # a hit weighs about two misses in OctoMap's log-odds
+        m.clear_rays(origin, targets - origin)
+    centres, _, occupied = m.voxels()
+    box_top = occupied & (centres[:, 2] > 0.15)
+    assert not box_top.any()
+    # Nothing was marked occupied where the rays were cut off (3.5 m out).
+    assert not np.any(occupied & (np.linalg.norm(centres - origin, axis=1) > 3.0))
