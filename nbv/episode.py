@@ -645,16 +645,14 @@ def _sky_rays(depth, K, T, fusion) -> np.ndarray:
     """World directions of the pixels without a return whose ray stays above the ground within
     the sensor's range (`gpis_jax.dynamic.ground_fill` reaches `max_depth`)."""
     from gpis_jax.dynamic import ground_fill
+    from nbv.robot import depth_to_world
 
-    K, T = np.asarray(K, float), np.asarray(T, float)
+    K, T = jnp.asarray(K), jnp.asarray(T)
     max_depth = float(fusion.max_depth)
-    fill = np.asarray(
-        ground_fill(jnp.asarray(K), jnp.asarray(T), depth.shape, float(fusion.ground_z), max_depth)
-    )
+    fill = np.asarray(ground_fill(K, T, depth.shape, float(fusion.ground_z), max_depth))
     none = ~((depth > float(fusion.min_depth)) & (depth < max_depth)) & (fill >= max_depth)
-    v, u = np.nonzero(none)
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], -1)
-    return rays @ T[:3, :3].T
+    at_unit_depth, _ = depth_to_world(jnp.ones(depth.shape, K.dtype), K, T)
+    return np.asarray(at_unit_depth)[none] - np.asarray(T[:3, 3])
 
 
 def _place(tree, sharding):
