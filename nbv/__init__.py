@@ -13,7 +13,8 @@
 - the robot: `RobotSpec`, `camera_pose`; its base's planar laser scanner: `LaserSpec`,
   `laser_scan`, `update_obstacles` (the obstacles candidates and paths keep clear of);
 - maps: the dynamic GPIS map (`GPISMapSpec`, `create_gpis_map`, `update_gpis_map`,
-  `gpis_map_view`) and the OctoMap baseline (`OctoMapMapper`, `FRONTIER_ONLY`);
+  `gpis_map_view`, `forget_box`: a picked object's points out of the map) and the OctoMap
+  baseline (`OctoMapMapper`, `FRONTIER_ONLY`);
 - the loop: `EpisodeSpec`, `Stages`, `run_episodes` (methods ``"ours"``, ``"frontier"``,
   ``"random"``), `CycleRecord`, `EpisodeResult`;
 - learned weights: `Decision`, `surrogate`, `fit`.
@@ -37,7 +38,13 @@ from nbv.episode import (
     Stages,
     run_episodes,
 )
-from nbv.gpis_adapter import GPISMapSpec, create_gpis_map, gpis_map_view, update_gpis_map
+from nbv.gpis_adapter import (
+    GPISMapSpec,
+    create_gpis_map,
+    forget_box,
+    gpis_map_view,
+    update_gpis_map,
+)
 from nbv.grid import GroundGrid, bilinear, cell_centres
 from nbv.laser import LaserSpec, laser_scan, update_obstacles
 from nbv.learn import Decision, FitResult, fit, surrogate
@@ -119,6 +126,7 @@ __all__ = [
     "factor_scores",
     "failure_penalty",
     "fit",
+    "forget_box",
     "frontier_gain",
     "gpis_map_view",
     "information_gain",

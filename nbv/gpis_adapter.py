@@ -36,8 +36,8 @@ __all__ = [
     "create_gpis_map",
     "empty_view",
     "forget_box",
-    "in_object_box",
     "gpis_map_view",
+    "in_object_box",
     "update_gpis_map",
 ]
 
