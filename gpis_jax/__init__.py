@@ -18,11 +18,12 @@
   `GPISMap`, `MapSample`, `ClassicField`, `LogField`;
 - online fusion of depth frames, one jitted call a frame: `integrate`, `observe_frame`,
   `frame_normals`, `measurement_noise`, `FusionConfig`, `NoiseModel`, `FrameStats`;
-- dynamic scenes: the 2.5D free-space removal test `free_space_test` and the virtual wall
+- dynamic scenes: the 2.5D free-space removal test `free_space_test` (over a known ground,
+  `ground_fill`: how far a ray without a return saw free space) and the virtual wall
   `virtual_wall`, `VirtualWall`;
 """
 
-from gpis_jax.dynamic import VirtualWall, free_space_test, virtual_wall
+from gpis_jax.dynamic import VirtualWall, free_space_test, ground_fill, virtual_wall
 from gpis_jax.fields import (
     ClassicGPIS,
     FieldSample,
@@ -133,6 +134,7 @@ __all__ = [
     "fit_log",
     "frame_normals",
     "free_space_test",
+    "ground_fill",
     "frontier_score",
     "frontier_scores",
     "grid_points",
