@@ -159,11 +159,9 @@ def _free_test(points, valid, depth, K, T, margin, relative, window, min_depth, 
     _, ok = backproject(depth, K, min_depth=min_depth, max_depth=max_depth)
     dtype = points.dtype
     margin, relative = jnp.asarray(margin, dtype), jnp.asarray(relative, dtype)
-    fill = None
     if ground_z is not None:
-        fill = ground_fill(K, T, depth.shape, jnp.asarray(ground_z, dtype),
-                           jnp.asarray(max_depth, dtype))
-    return _free(points, valid, depth, ok, K, T, margin, relative, window, fill)
+        ground_z, max_depth = jnp.asarray(ground_z, dtype), jnp.asarray(max_depth, dtype)
+    return _free(points, valid, depth, ok, K, T, margin, relative, window, ground_z, max_depth)
 
 
 def ground_fill(
@@ -186,8 +184,10 @@ def ground_fill(
     return jnp.where((height > 0) & jnp.isfinite(fill), fill, 0.0)
 
 
-def _free(points, valid, depth, depth_ok, K, T, margin, relative, window, fill=None):
+def _free(points, valid, depth, depth_ok, K, T, margin, relative, window, ground_z=None,
+          max_depth=None):
     h, w = depth.shape
+    fill = None if ground_z is None else ground_fill(K, T, depth.shape, ground_z, max_depth)
     dmin = min_depth_window(depth, depth_ok, window, fill)
     p_cam = to_camera(T, points)
     uv, front = project(K, p_cam, min_z=jnp.asarray(1e-6, points.dtype))

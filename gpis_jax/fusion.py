@@ -47,7 +47,7 @@ from gpis_jax._camera import (
     shift,
     to_world,
 )
-from gpis_jax.dynamic import _free, _virtual_wall, ground_fill
+from gpis_jax.dynamic import _free, _virtual_wall
 from gpis_jax.map import GPISMap, _remove, insert_points, refit
 
 __all__ = [
@@ -251,14 +251,10 @@ def _integrate(m: GPISMap, depth, K, T, config: FusionConfig):
     dtype = m.dtype
     T = check_pose(T, dtype)
     obs, depth_ok = _observe(depth, K, T, config)
-    fill = None
-    if config.ground_z is not None:
-        fill = ground_fill(
-            K, T, depth.shape, config.ground_z.astype(dtype), config.max_depth.astype(dtype)
-        )
+    ground_z = None if config.ground_z is None else config.ground_z.astype(dtype)
     gone = _free(
         m.points, m.valid, depth, depth_ok, K, T, config.margin.astype(dtype),
-        config.relative.astype(dtype), config.window, fill,
+        config.relative.astype(dtype), config.window, ground_z, config.max_depth.astype(dtype),
     ) & config.remove
     removed = jnp.sum(gone, dtype=jnp.int32)
     m = _remove(m, gone)
