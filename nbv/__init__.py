@@ -7,7 +7,8 @@
 - the utility: `UtilityWeights`, `UtilitySpec`, `utility`, `batched_utility` and its six factors
   (`information_gain`, `frontier_gain`, `manipulability`, `pick_order`, `travel_score`,
   `failure_penalty`), combined by product or weighted sum;
-- selection: `select_nbv`, `select_random`, `choose_brick`; status codes in `nbv.status`;
+- selection: `select_nbv`, `select_random`, `choose_brick` (the highest reachable brick that no
+  known brick rests on: `covered_bricks`); status codes in `nbv.status`;
 - metrics: `nbv.metrics` (bricks %, map coverage %, falls, collisions); ground truth:
   `box_top_heights`;
 - the robot: `RobotSpec`, `camera_pose`; its base's planar laser scanner: `LaserSpec`,
@@ -69,6 +70,7 @@ from nbv.utility import (
     UtilityWeights,
     batched_utility,
     combine,
+    covered_bricks,
     factor_scores,
     failure_penalty,
     frontier_gain,
@@ -121,6 +123,7 @@ __all__ = [
     "choose_brick",
     "combine",
     "contour_reference",
+    "covered_bricks",
     "create_gpis_map",
     "coverage_percent",
     "factor_scores",

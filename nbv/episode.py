@@ -31,14 +31,17 @@ what it has seen joins the footprint the candidates are made from, and the base 
 step onto a seen obstacle (the navigation of a real base). Without it (``laser=None``) the base
 drives on through whatever the map has not seen.
 
-**Picks.** The robot picks the highest known brick within the arm's reach (`select.choose_brick`).
-The pick succeeds when that brick is still present and truly within reach (a brick may have
-fallen since it was seen); otherwise, or with no known brick in reach, the view is a failure,
-recorded for the failure penalty. Bricks are *known* once seen in a frame (at least
-`min_brick_pixels` pixels of the segmentation: the thesis' AR tags), at the pose they were seen
-at, and forgotten when a pick of them fails. A picked brick's points leave the map with it
-(`EpisodeSpec.forget_picked`, in every method's map): the robot knows what it lifted and from
-where, while the camera's free-space test cannot see past most of a pile's upper layers (see
+**Picks.** The robot picks the highest known brick within the arm's reach (`select.choose_brick`,
+the thesis' rule). With `EpisodeSpec.pick_uncovered` it also knows each seen brick's footprint and
+passes over bricks that a known brick rests on while any other is in reach, and the pick order
+values only those (`utility.covered_bricks`); off by default, as it picked fewer bricks in the
+thesis-sized runs (see `EpisodeSpec`). The pick succeeds when that brick is still present and truly
+within reach (a brick may have fallen since it was seen); otherwise, or with no known brick in
+reach, the view is a failure, recorded for the failure penalty. Bricks are *known* once seen in a
+frame (at least `min_brick_pixels` pixels of the segmentation: the thesis' AR tags), at the pose
+they were seen at, and forgotten when a pick of them fails. A picked brick's points leave the map
+with it (`EpisodeSpec.forget_picked`, in every method's map): the robot knows what it lifted and
+from where, while the camera's free-space test cannot see past most of a pile's upper layers (see
 `nbv.gpis_adapter.forget_box`). Bricks that fell are left to that test.
 """
 
@@ -126,7 +129,13 @@ class EpisodeSpec(eqx.Module):
     has seen join the mapped footprint that candidates and paths keep clear of;
     `forget_picked` (static: a picked brick's points leave the map with it, every method's map,
     `nbv.gpis_adapter.forget_box`; False: only the camera's free-space test removes them) and
-    `forget_margin` (m, the box's inflation).
+    `forget_margin` (m, the box's inflation); `pick_uncovered` (static; default False, the
+    thesis' rule: the highest brick in reach): the robot knows each seen brick's footprint
+    too, and picks and values only bricks that no known brick rests on while any is in reach
+    (`nbv.select.choose_brick`, `nbv.utility.covered_bricks`). In Table 4.2's case 1 at
+    thesis size (5 runs, same piles and keys) it cut the falls from 44 to 29 but the bricks
+    picked from 95 to 56 %: the uncovered bricks of those piles' upper layers are mostly out
+    of reach from the pile's edge, and views that reach one are few.
     """
 
     grid: GroundGrid
@@ -148,6 +157,7 @@ class EpisodeSpec(eqx.Module):
     laser: LaserSpec | None = LaserSpec()
     forget_picked: bool = eqx.field(static=True, default=True)
     forget_margin: float | Array = 0.03
+    pick_uncovered: bool = eqx.field(static=True, default=False)
 
 
 class AgentState(eqx.Module):
@@ -228,7 +238,8 @@ def init_agent(
     """The agent at `pose` before its first observation; the pile is every present brick."""
     n = model.n_objects
     present = ~sim.removed & jnp.asarray(np.asarray(model.free))
-    belief = BrickBelief(jnp.zeros((n, 3), sim.qpos.dtype), jnp.zeros(n, bool))
+    belief = _known_bricks(model, sim, jnp.zeros(n, bool), spec)
+    belief = jax.tree.map(jnp.zeros_like, belief)
     failures = FailureMemory.empty(spec.failure_capacity)
     failures = FailureMemory(
         failures.position.astype(sim.qpos.dtype), failures.valid, failures.count
@@ -283,8 +294,24 @@ def see_bricks(
     n = model.n_objects
     counts = jnp.sum(frame.object.reshape(-1)[:, None] == jnp.arange(n)[None, :], axis=0)
     seen = (counts >= spec.min_brick_pixels) & ~sim.removed
-    position = jnp.where(seen[:, None], object_positions(model, sim.qpos), belief.position)
-    return BrickBelief(position, (belief.valid | seen) & ~sim.removed)
+    now = _known_bricks(model, sim, seen, spec)
+    updated = jax.tree.map(
+        lambda new, old: jnp.where(jnp.reshape(seen, seen.shape + (1,) * (new.ndim - 1)), new, old),
+        now,
+        belief,
+    )
+    return eqx.tree_at(lambda b: b.valid, updated, (belief.valid | seen) & ~sim.removed)
+
+
+def _known_bricks(
+    model: SceneModel, sim: SimState, valid: Bool[Array, " n"], spec: EpisodeSpec
+) -> BrickBelief:
+    """Every object at its current true pose (footprints too with `spec.pick_uncovered`)."""
+    position = object_positions(model, sim.qpos)
+    if not spec.pick_uncovered:
+        return BrickBelief(position, valid)
+    rotation = quat_to_matrix(object_quaternions(model, sim.qpos))
+    return BrickBelief.from_poses(position, rotation, jnp.asarray(model.extents), valid)
 
 
 def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_on: bool):
@@ -456,7 +483,7 @@ def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickO
     result = pick(model, sim, index, steps=spec.pick_steps, threshold=spec.fall_threshold)
     falls = jnp.where(success, result.falls, 0)
     attempted = choice.valid & (jnp.arange(model.n_objects) == b)
-    belief = BrickBelief(state.belief.position, state.belief.valid & ~attempted)
+    belief = eqx.tree_at(lambda b_: b_.valid, state.belief, state.belief.valid & ~attempted)
     picked = state.picked | (success & (jnp.arange(model.n_objects) == b))
     failures = state.failures.add(state.pose[:2], ~success)
     # The pile changed: the laser scans it again from where the base stands.
@@ -487,10 +514,11 @@ def decision(
     candidates: Candidates,
     state: AgentState,
     truth: Float[Array, "H W"],
+    spec: EpisodeSpec,
 ) -> Decision:
     """The decision the robot faces (for `nbv.learn`), with the scene's ground truth."""
     present = ~state.sim.removed & jnp.asarray(np.asarray(model.free))
-    true_bricks = BrickBelief(object_positions(model, state.sim.qpos), present)
+    true_bricks = _known_bricks(model, state.sim, present, spec)
     return Decision(view, candidates, state.pose, state.belief, state.failures, truth, true_bricks)
 
 
@@ -572,7 +600,7 @@ class Stages:
                 )
             ),
             "map_view": jax.vmap(lambda mp: gpis_map_view(mp, s.grid)),
-            "decision": jax.vmap(lambda v, c, st, t: decision(m, v, c, st, t)),
+            "decision": jax.vmap(lambda v, c, st, t: decision(m, v, c, st, t, s)),
         }
         self.names = tuple(batched)
         if sharding is not None:

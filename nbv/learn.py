@@ -40,6 +40,7 @@ from nbv.utility import (
     UtilityWeights,
     brick_reachable,
     combine,
+    covered_bricks,
     factor_scores,
     normalise,
     visibility,
@@ -114,12 +115,14 @@ def coverage_gain(
 
 
 def pick_success(decision: Decision, robot: RobotSpec) -> Float[Array, " K"]:
-    """Height (over the tallest present brick) of the highest true brick within each reach."""
+    """Height (over the tallest present brick) of the highest true brick within each reach
+    that no other rests on (`nbv.utility.covered_bricks`, when `true_bricks` has footprints)."""
     true = decision.true_bricks
     tallest = jnp.max(jnp.where(true.valid, true.position[:, 2], 0.0), initial=0.0)
+    free = ~covered_bricks(true)
 
     def one(pose):
-        ok = brick_reachable(pose, true, robot)
+        ok = brick_reachable(pose, true, robot) & free
         top = jnp.max(jnp.where(ok, true.position[:, 2], 0.0), initial=0.0)
         return jnp.where(tallest > 0, top / jnp.where(tallest > 0, tallest, 1.0), 0.0)
 

@@ -19,7 +19,9 @@ into one utility per candidate from a `UtilityWeights` pytree. Callers `jax.vmap
   known pile surface no higher than the arm reaches, so the base goes where there is something
   to pick.
 - **pick order**: the height of the highest known brick within reach (Fig. 4.3c); picking from
-  the top keeps the pile stable (without it, Table 4.1 shows more falls).
+  the top keeps the pile stable (without it, Table 4.1 shows more falls). A brick that another
+  known brick rests on (`covered_bricks`) does not count: the top within one view's reach may
+  hold up a brick beyond it.
 - **travel distance**: ``exp(-d / travel_scale)`` of the path length around the pile from the
   current base pose (arc length at the mean radius plus the radial change); short moves save time
   and pass fewer unknown obstacles (without it, Table 4.1 shows collisions).
@@ -56,14 +58,17 @@ __all__ = [
     "batched_utility",
     "brick_reachable",
     "combine",
+    "covered_bricks",
     "factor_scores",
     "failure_penalty",
+    "footprints",
     "frontier_gain",
     "information_gain",
     "manipulability",
     "normalise",
     "pick_order",
     "reach_samples",
+    "segment_distance",
     "travel_score",
     "utility",
     "view_gains",
@@ -157,10 +162,116 @@ class UtilitySpec(eqx.Module):
 
 
 class BrickBelief(eqx.Module):
-    """Bricks the robot knows of (seen and not yet picked): centres and a validity mask."""
+    """Bricks the robot knows of (seen and not yet picked).
+
+    **Fields:**
+
+    - `position`: `float[B, 3]`, the centres (world frame, metres).
+    - `valid`: `bool[B]`, which slots hold a known brick.
+    - `half_axis`, `radius` (optional, together): each brick's footprint on the ground as a
+        capsule, the segment ``centre ± half_axis`` (`float[B, 2]`, world xy) swept by a disc of
+        `radius` (`float[B]`); see `footprints`. With them, `covered_bricks` can tell which
+        bricks others rest on, and `pick_order` and `nbv.select.choose_brick` pass those over.
+        Without them (None) no brick counts as covered.
+    """
 
     position: Float[Array, "B 3"]
     valid: Bool[Array, " B"]
+    half_axis: Float[Array, "B 2"] | None = None
+    radius: Float[Array, " B"] | None = None
+
+    @classmethod
+    def from_poses(
+        cls,
+        position: Float[Array, "B 3"],
+        rotation: Float[Array, "B 3 3"],
+        extents: Float[Array, "B 3"],
+        valid: Bool[Array, " B"],
+    ) -> BrickBelief:
+        """Known bricks with their footprints, from their poses (world-from-object `rotation`)
+        and full box `extents` (metres)."""
+        half_axis, radius = footprints(rotation, extents)
+        return cls(position, valid, half_axis, radius)
+
+
+def footprints(
+    rotation: Float[Array, "B 3 3"], extents: Float[Array, "B 3"]
+) -> tuple[Float[Array, "B 2"], Float[Array, " B"]]:
+    """Each box's footprint on the ground as a capsule: the horizontal projection of its
+    longest axis, shortened by the radius, and a radius of half its middle extent.
+
+    For a brick lying flat (0.2 m square section) the capsule is its rectangle less the four
+    corners' ``r² (1 - π/4)``; for one on its end, a disc of that radius.
+
+    **Returns:** `half_axis` `float[B, 2]` (world xy, from the centre to an end of the
+    segment) and `radius` `float[B]`.
+    """
+    order = jnp.argsort(extents, axis=-1)
+    longest = order[:, 2]
+    radius = 0.5 * jnp.take_along_axis(extents, order[:, 1:2], -1)[:, 0]
+    half_length = 0.5 * jnp.take_along_axis(extents, longest[:, None], -1)[:, 0]
+    axis = jnp.take_along_axis(rotation, longest[:, None, None], -1)[..., 0]  # world, unit
+    return axis[:, :2] * jnp.maximum(half_length - radius, 0.0)[:, None], radius
+
+
+def _cross2(u: Float[Array, "2"], v: Float[Array, "2"]) -> Float[Array, ""]:
+    return u[0] * v[1] - u[1] * v[0]
+
+
+def _point_segment_distance(p, a, b) -> Float[Array, ""]:
+    ab = b - a
+    length_sq = ab @ ab
+    ok = length_sq > 1e-18
+    t = jnp.clip(jnp.where(ok, (p - a) @ ab / jnp.where(ok, length_sq, 1.0), 0.0), 0.0, 1.0)
+    d = p - (a + t * ab)
+    sq = d @ d
+    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+
+def segment_distance(
+    a: Float[Array, "2"], b: Float[Array, "2"], c: Float[Array, "2"], d: Float[Array, "2"]
+) -> Float[Array, ""]:
+    """Distance between the plane segments ``ab`` and ``cd`` (0 where they cross)."""
+    crossing = (_cross2(b - a, c - a) * _cross2(b - a, d - a) < 0) & (
+        _cross2(d - c, a - c) * _cross2(d - c, b - c) < 0
+    )
+    ends = jnp.stack(
+        [
+            _point_segment_distance(a, c, d),
+            _point_segment_distance(b, c, d),
+            _point_segment_distance(c, a, b),
+            _point_segment_distance(d, a, b),
+        ]
+    )
+    return jnp.where(crossing, 0.0, jnp.min(ends))
+
+
+def covered_bricks(
+    bricks: BrickBelief, *, height: float | Array = 0.1, margin: float | Array = 0.01
+) -> Bool[Array, " B"]:
+    """Known bricks that another known brick rests on (all False without footprints).
+
+    Brick ``j`` covers brick ``i`` when its centre is more than `height` metres higher and
+    their footprints overlap by more than `margin`: the capsules' axes are nearer than
+    ``r_i + r_j - margin``. Picking a covered brick takes away what holds the one above; in
+    the thesis-sized runs such picks made nearly all the falls (see `nbv.select.choose_brick`).
+    """
+    if bricks.half_axis is None or bricks.radius is None:
+        return jnp.zeros(bricks.valid.shape, bool)
+    xy, half = bricks.position[:, :2], bricks.half_axis
+
+    def pair(pi, ai, pj, aj):
+        return segment_distance(pi - ai, pi + ai, pj - aj, pj + aj)
+
+    dist = jax.vmap(lambda pi, ai: jax.vmap(lambda pj, aj: pair(pi, ai, pj, aj))(xy, half))(
+        xy, half
+    )  # [i, j]
+    z = bricks.position[:, 2]
+    above = z[None, :] - z[:, None] > height
+    overlap = dist < bricks.radius[:, None] + bricks.radius[None, :] - margin
+    n = z.shape[0]
+    others = bricks.valid[None, :] & ~jnp.eye(n, dtype=bool)
+    return bricks.valid & jnp.any(above & overlap & others, axis=1)
 
 
 class FailureMemory(eqx.Module):
@@ -333,10 +444,15 @@ def brick_reachable(
 def pick_order(
     poses: Float[Array, "K 3"], bricks: BrickBelief, robot: RobotSpec
 ) -> Float[Array, " K"]:
-    """Height of the highest known brick within reach of each candidate (0 if none; Fig. 4.3c)."""
+    """Height of the highest known brick within reach of each candidate (0 if none; Fig. 4.3c).
+
+    Covered bricks (`covered_bricks`, when the belief has footprints) do not count: the
+    brick a view offers is one that nothing rests on.
+    """
+    free = ~covered_bricks(bricks)
 
     def one(pose):
-        ok = brick_reachable(pose, bricks, robot)
+        ok = brick_reachable(pose, bricks, robot) & free
         return jnp.max(jnp.where(ok, jnp.maximum(bricks.position[:, 2], 0.0), 0.0), initial=0.0)
 
     return jax.vmap(one)(poses)

@@ -155,8 +155,9 @@ def test_a_pick_takes_the_brick_out_of_the_map(case):
     """After a pick the map holds no point in the picked brick's box, where it was grasped."""
     from nbv.episode import _empty_maps, init_agent
     from nbv.gpis_adapter import in_object_box
-    from nbv.utility import UtilityWeights
-    from scenes.physics import object_positions
+    from nbv.utility import UtilityWeights, footprints
+    from scenes import quat_to_matrix
+    from scenes.physics import object_positions, object_quaternions
 
     stages, sims, start = case
     spec, model = stages.spec, stages.model
@@ -167,10 +168,18 @@ def test_a_pick_takes_the_brick_out_of_the_map(case):
     frames = stages.observe(state.sim, state.pose, keys)
     maps = stages.update_map(maps, frames)
     state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))
+    # Seen bricks are known with their footprints (the cover test's input) at their true poses.
+    seen = np.asarray(state.belief.valid[0])
+    assert seen.any()
+    rotation = quat_to_matrix(object_quaternions(model, state.sim.qpos[0]))
+    half, radius = footprints(rotation, jnp.asarray(model.extents))
+    np.testing.assert_allclose(np.asarray(state.belief.half_axis[0])[seen], np.asarray(half)[seen])
+    np.testing.assert_allclose(np.asarray(state.belief.radius[0])[seen], np.asarray(radius)[seen])
     weights = jax.tree.map(lambda w: jnp.full((1,), w, start.dtype), UtilityWeights())
     selection, cands, _ = stages.plan(stages.map_view(maps), state, weights)
     state, _ = stages.drive(state, selection, cands, stages.true_height(state.sim))
     outcome = stages.pick(state)
+    assert state.belief.half_axis is not None and outcome.state.belief.half_axis is not None
     assert bool(outcome.success[0])
     b = int(outcome.brick[0])
     np.testing.assert_allclose(
