@@ -53,6 +53,7 @@ __all__ = [
     "coverage_gain",
     "fit",
     "inverse_softplus",
+    "mean_surrogate",
     "pick_success",
     "policy",
     "policy_from_scores",
@@ -184,6 +185,23 @@ def surrogate(
     return jnp.sum(pi * (gain + pick_weight * success))
 
 
+def mean_surrogate(
+    decisions: Decision,
+    weights: UtilityWeights,
+    *,
+    robot: RobotSpec | None = None,
+    spec: UtilitySpec | None = None,
+    chunk: int = 8,
+    **options,
+) -> Float[Array, ""]:
+    """The mean `surrogate` over a batch of decisions, `chunk` (static) decisions at a time."""
+
+    def one(d):
+        return surrogate(d, weights, robot=robot, spec=spec, **options)
+
+    return jnp.mean(jax.lax.map(one, decisions, batch_size=chunk))
+
+
 def inverse_softplus(w: Array) -> Array:
     """``θ`` with ``softplus(θ) = w`` (``w > 0``; tiny weights are floored at 1e-4)."""
     w = jnp.maximum(w, 1e-4)
@@ -207,6 +225,7 @@ def fit(
     temperature: float = 0.3,
     pick_weight: float = 1.0,
     prior_strength: float = 1e-3,
+    chunk: int = 8,
 ) -> FitResult:
     """Fit the weights on a batch of decisions (a `Decision` with a leading axis).
 
@@ -221,6 +240,9 @@ def fit(
     - `robot`, `spec`: as for the utility.
     - `steps`, `learning_rate`: Adam's steps and rate.
     - `temperature`, `pick_weight`: of the surrogate.
+    - `chunk`: static, decisions whose weight-free parts (factor scores, coverage gains, pick
+        successes) are computed at once. Memory grows with it: one thesis-sized decision (a
+        90 x 90 grid, 50 candidates) takes about 140 MB, so 240 at once would not fit a laptop.
 
     **Returns:** a `FitResult` with the fitted weights, the training objective per step and,
     with `validation`, the validation objective per step (index 0: the initial weights).
@@ -248,8 +270,9 @@ def fit(
 
         return objective
 
-    train = objective_of(jax.jit(jax.vmap(fixed))(decisions))
-    held = None if validation is None else objective_of(jax.jit(jax.vmap(fixed))(validation))
+    fixed_all = jax.jit(lambda d: jax.lax.map(fixed, d, batch_size=chunk))
+    train = objective_of(fixed_all(decisions))
+    held = None if validation is None else objective_of(fixed_all(validation))
 
     def loss(theta):
         return -train(theta) + prior_strength * jnp.sum((theta - theta0) ** 2)

@@ -21,7 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nbv.learn import fit, surrogate  # noqa: E402
+from nbv.learn import fit, mean_surrogate  # noqa: E402
 from nbv.utility import FACTORS, THESIS_NAMES, UtilityWeights  # noqa: E402
 from paper_figs._nbv_runs import (  # noqa: E402
     CASES,
@@ -59,18 +59,14 @@ def learned(out: Path, quick: bool) -> dict:
             spec=spec.utility,
             steps=60 if quick else 300,
         )
-        j = jax.jit(
-            jax.vmap(
-                lambda d, w: surrogate(d, w, robot=spec.robot, spec=spec.utility), in_axes=(0, None)
-            )
-        )
+        j = jax.jit(lambda d, w: mean_surrogate(d, w, robot=spec.robot, spec=spec.utility))
         return {
             "weights": np.asarray(result.weights.as_array()),
             "history": np.asarray(result.history),
-            "train_hand": float(jnp.mean(j(train, hand))),
-            "train_learned": float(jnp.mean(j(train, result.weights))),
-            "val_hand": float(jnp.mean(j(held_back, hand))),
-            "val_learned": float(jnp.mean(j(held_back, result.weights))),
+            "train_hand": float(j(train, hand)),
+            "train_learned": float(j(train, result.weights)),
+            "val_hand": float(j(held_back, hand)),
+            "val_learned": float(j(held_back, result.weights)),
             "best_step": int(np.argmax(np.asarray(result.validation))),
             "validation": np.asarray(result.validation),
             "decisions": int(train.current.shape[0]),
