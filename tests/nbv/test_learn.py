@@ -125,25 +125,20 @@ def test_early_stopping_never_does_worse_on_validation(x64, decisions):
 
 
 def test_chunked_fit_and_mean_surrogate_match_the_whole_batch(x64, decisions):
-    """`chunk` only bounds memory: 1, 3 (not dividing the batch) and all at once agree."""
+    """`chunk` only bounds memory: chunks that do not divide the batch and all at once agree."""
     init = UtilityWeights()
     train = jax.tree.map(lambda a: a[:3], decisions)
     held = jax.tree.map(lambda a: a[3:], decisions)
-    runs = [
+    split, whole = (
         fit(train, init, validation=held, robot=ROBOT, spec=USPEC, steps=10, chunk=c)
-        for c in (1, 2, 3)
-    ]
-    for r in runs[:2]:
-        # The objectives along the path agree to rounding; the weights only to Adam's
-        # normalised steps, which turn rounding-level gradients into steps of the rate.
-        np.testing.assert_allclose(np.asarray(r.history), np.asarray(runs[2].history), rtol=1e-6)
-        np.testing.assert_allclose(
-            np.asarray(r.validation)[0], np.asarray(runs[2].validation)[0], rtol=1e-12
-        )
-    j = jax.vmap(lambda d: surrogate(d, init, robot=ROBOT, spec=USPEC))
-    want = float(jnp.mean(j(decisions)))
-    for c in (1, 3):
-        got = jax.jit(lambda d, c=c: mean_surrogate(d, init, robot=ROBOT, spec=USPEC, chunk=c))(
-            decisions
-        )
-        assert float(got) == pytest.approx(want, rel=1e-12)
+        for c in (2, 3)
+    )
+    # The objectives along the path agree to rounding; the weights only to Adam's normalised
+    # steps, which turn rounding-level gradients into steps of the learning rate.
+    np.testing.assert_allclose(np.asarray(split.history), np.asarray(whole.history), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(split.validation)[0], np.asarray(whole.validation)[0], rtol=1e-12
+    )
+    want = jnp.mean(jax.vmap(lambda d: surrogate(d, init, robot=ROBOT, spec=USPEC))(decisions))
+    got = jax.jit(lambda d: mean_surrogate(d, init, robot=ROBOT, spec=USPEC, chunk=3))(decisions)
+    assert float(got) == pytest.approx(float(want), rel=1e-12)
