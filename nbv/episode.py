@@ -238,8 +238,8 @@ def init_agent(
     """The agent at `pose` before its first observation; the pile is every present brick."""
     n = model.n_objects
     present = ~sim.removed & jnp.asarray(np.asarray(model.free))
-    belief = _known_bricks(model, sim, jnp.zeros(n, bool), spec)
-    belief = jax.tree.map(jnp.zeros_like, belief)
+    # Nothing known yet, in the structure `see_bricks` returns (footprints or not).
+    belief = jax.tree.map(jnp.zeros_like, _known_bricks(model, sim, jnp.zeros(n, bool), spec))
     failures = FailureMemory.empty(spec.failure_capacity)
     failures = FailureMemory(
         failures.position.astype(sim.qpos.dtype), failures.valid, failures.count
@@ -296,7 +296,7 @@ def see_bricks(
     seen = (counts >= spec.min_brick_pixels) & ~sim.removed
     now = _known_bricks(model, sim, seen, spec)
     updated = jax.tree.map(
-        lambda new, old: jnp.where(jnp.reshape(seen, seen.shape + (1,) * (new.ndim - 1)), new, old),
+        lambda new, old: jnp.where(seen.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
         now,
         belief,
     )
