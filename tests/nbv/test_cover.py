@@ -110,14 +110,15 @@ def test_covered_bricks_hand_cases(x64):
     loose = np.asarray(COVERED(bricks, margin=-0.01))
     np.testing.assert_array_equal(loose, [True, False, False, True, False, False])
     # Unknown bricks neither cover nor are covered.
-    hidden = eqx_valid(bricks, [True, False, False, True, True, True])
+    hidden = with_valid(bricks, [True, False, False, True, True, True])
     np.testing.assert_array_equal(np.asarray(COVERED(hidden)), False)
     # Without footprints nothing is covered.
     plain = BrickBelief(bricks.position, bricks.valid)
     np.testing.assert_array_equal(np.asarray(COVERED(plain)), False)
 
 
-def eqx_valid(bricks, valid):
+def with_valid(bricks, valid):
+    """The same bricks with another validity mask."""
     return BrickBelief(bricks.position, jnp.asarray(valid), bricks.half_axis, bricks.radius)
 
 
@@ -187,7 +188,7 @@ def test_choose_brick_passes_over_a_covered_top_and_falls_back_when_all_are_cove
     plain = BrickBelief(bricks.position, bricks.valid)
     assert int(CHOOSE(pose, plain, ROBOT).index) == 0
     # Only covered bricks in reach: the highest of them.
-    only_covered = eqx_valid(bricks, [True, True, False])
+    only_covered = with_valid(bricks, [True, True, False])
     assert int(CHOOSE(pose, only_covered, ROBOT).index) == 0
     # The pick-order factor values the free brick's height, not the covered one's.
     poses = pose[None]
