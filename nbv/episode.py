@@ -135,7 +135,10 @@ class EpisodeSpec(eqx.Module):
     (`nbv.select.choose_brick`, `nbv.utility.covered_bricks`). In Table 4.2's case 1 at
     thesis size (5 runs, same piles and keys) it cut the falls from 44 to 29 but the bricks
     picked from 95 to 56 %: the uncovered bricks of those piles' upper layers are mostly out
-    of reach from the pile's edge, and views that reach one are few.
+    of reach from the pile's edge, and views that reach one are few. `detours` (static, metres;
+    default ``()``: the direct path only): when obstacles the laser has seen block the direct
+    path round the pile, the base tries that path bulged outwards by each of these distances,
+    then the long way round (`drive`).
     """
 
     grid: GroundGrid
@@ -158,6 +161,7 @@ class EpisodeSpec(eqx.Module):
     forget_picked: bool = eqx.field(static=True, default=True)
     forget_margin: float | Array = 0.03
     pick_uncovered: bool = eqx.field(static=True, default=False)
+    detours: tuple[float, ...] = eqx.field(static=True, default=())
 
 
 class AgentState(eqx.Module):
@@ -372,6 +376,69 @@ def plan_random(
     return select_random(key, cands, state.pose), cands
 
 
+def _paths(
+    start: Float[Array, "2"],
+    target: Float[Array, "3"],
+    centre: Float[Array, "2"],
+    index: Int[Array, ""],
+    candidates: Candidates,
+    spec: EpisodeSpec,
+) -> Float[Array, "P N 2"]:
+    """The base's paths round the pile from `start` to `target`: first the direct one (polar
+    coordinates about `centre` interpolated the shortest way round, kept the stand-off off
+    the mapped contour), then, for each of `spec.detours`, that path bulged outwards by up to
+    that many metres (``+ b sin(π s)``), then the same going the long way round."""
+    d0, d1 = start - centre, target[:2] - centre
+    r0, r1 = jnp.linalg.norm(d0), jnp.linalg.norm(d1)
+    a0, a1 = jnp.arctan2(d0[1], d0[0]), jnp.arctan2(d1[1], d1[0])
+    short = jnp.arctan2(jnp.sin(a1 - a0), jnp.cos(a1 - a0))
+    s = (jnp.arange(spec.path_samples) + 1.0) / spec.path_samples
+    # The mapped contour of the target's pile, by angle about its centre.
+    own = (candidates.pile == candidates.pile[index]) & candidates.exists
+    rel = candidates.contour - centre[None, :]
+    c_angle = jnp.arctan2(rel[:, 1], rel[:, 0])
+    c_radius = jnp.linalg.norm(rel, axis=-1)
+
+    def clearance(angle):
+        gap = jnp.abs(jnp.arctan2(jnp.sin(c_angle - angle), jnp.cos(c_angle - angle)))
+        nearest_point = jnp.argmin(jnp.where(own, gap, jnp.inf))
+        return jnp.where(jnp.any(own), c_radius[nearest_point] + spec.candidates.standoff, 0.0)
+
+    def one(da, bulge):
+        a = a0 + s * da
+        r = jnp.maximum(r0 + s * (r1 - r0), jax.vmap(clearance)(a)) + bulge * jnp.sin(jnp.pi * s)
+        r = r.at[-1].set(r1)  # the path ends at the candidate itself
+        return centre[None, :] + jnp.stack([r * jnp.cos(a), r * jnp.sin(a)], -1)
+
+    bulges = jnp.asarray((0.0, *spec.detours), start.dtype)
+    if not len(spec.detours):
+        return one(short, bulges[0])[None]
+    long = short - jnp.sign(short) * 2 * jnp.pi
+    turns = jnp.concatenate([jnp.broadcast_to(short, bulges.shape), jnp.broadcast_to(long, bulges.shape)])
+    return jax.vmap(one)(turns, jnp.concatenate([bulges, bulges]))
+
+
+def _steps_blocked(seen: Float[Array, "H W"], here: Array, there: Array) -> Bool[Array, "..."]:
+    """A step onto a seen obstacle, unless the base already stands on one and the step does
+    not take it deeper (a brick rolled against it must not pin it for good)."""
+    return (there > 0) & ((here == 0) | (there > here))
+
+
+def _path_open(
+    obstacles: Bool[Array, "H W"],
+    start: Float[Array, "2"],
+    path: Float[Array, "N 2"],
+    spec: EpisodeSpec,
+) -> Bool[Array, ""]:
+    """Whether no step of `path` from `start` is blocked by the obstacles seen so far."""
+    seen = obstacles.astype(path.dtype)
+    points = jnp.concatenate([start[None], path])
+    overlap = jax.vmap(
+        lambda p: base_overlap(spec.grid, seen, p, spec.robot.base_radius, level=0.5)
+    )(points)
+    return ~jnp.any(_steps_blocked(seen, overlap[:-1], overlap[1:]))
+
+
 def drive(
     state: AgentState,
     selection: Selection,
@@ -387,33 +454,26 @@ def drive(
     sample and stops before a sample where its disc would overlap an obstacle seen so far (the
     navigation of a real base), ending there facing the pile centre; the scan updates
     `state.obstacles`. The collision is the base disc overlapping the true pile at a sample
-    it reached.
+    it reached. With `spec.detours` the base scans before it sets off and takes the first of
+    its paths (`_paths`: direct, bulged outwards, the long way round) that no obstacle seen so
+    far blocks.
     """
     target = selection.pose
     index = jnp.maximum(selection.index, 0)
     centre = candidates.centre[index]
-    d0, d1 = state.pose[:2] - centre, target[:2] - centre
-    r0, r1 = jnp.linalg.norm(d0), jnp.linalg.norm(d1)
-    a0, a1 = jnp.arctan2(d0[1], d0[0]), jnp.arctan2(d1[1], d1[0])
-    da = jnp.arctan2(jnp.sin(a1 - a0), jnp.cos(a1 - a0))
-    s = (jnp.arange(spec.path_samples) + 1.0) / spec.path_samples
-    r, a = r0 + s * (r1 - r0), a0 + s * da
-    # The mapped contour of the target's pile, by angle about its centre.
-    own = (candidates.pile == candidates.pile[index]) & candidates.exists
-    rel = candidates.contour - centre[None, :]
-    c_angle = jnp.arctan2(rel[:, 1], rel[:, 0])
-    c_radius = jnp.linalg.norm(rel, axis=-1)
-
-    def clearance(angle):
-        gap = jnp.abs(jnp.arctan2(jnp.sin(c_angle - angle), jnp.cos(c_angle - angle)))
-        nearest_point = jnp.argmin(jnp.where(own, gap, jnp.inf))
-        return jnp.where(jnp.any(own), c_radius[nearest_point] + spec.candidates.standoff, 0.0)
-
-    r = jnp.maximum(r, jax.vmap(clearance)(a))
-    r = r.at[-1].set(r1)  # the path ends at the candidate itself
-    path = centre[None, :] + jnp.stack([r * jnp.cos(a), r * jnp.sin(a)], -1)
-    moved = selection.valid
     radius = spec.robot.base_radius
+    paths = _paths(state.pose[:2], target, centre, index, candidates, spec)
+    obstacles = state.obstacles
+    if len(spec.detours):
+        # Look first, then take the first path the obstacles seen leave open (the direct one
+        # if none does): a base whose direct path starts into a seen obstacle is otherwise
+        # stuck where it stands for good, as every view past the obstacle fails in turn.
+        obstacles = _scan(obstacles, truth, state.pose, spec)
+        open_ = jax.vmap(lambda p: _path_open(obstacles, state.pose[:2], p, spec))(paths)
+        path = paths[jnp.where(jnp.any(open_), jnp.argmax(open_), 0)]
+    else:
+        path = paths[0]
+    moved = selection.valid
 
     def advance(carry, next_xy):
         # Scan where the base stands; stop short of a step onto an obstacle seen so far. A
@@ -424,12 +484,12 @@ def drive(
         seen = obstacles.astype(truth.dtype)
         here = base_overlap(spec.grid, seen, xy, radius, level=0.5)
         there = base_overlap(spec.grid, seen, next_xy, radius, level=0.5)
-        blocked = (there > 0) & ((here == 0) | (there > here))
+        blocked = _steps_blocked(seen, here, there)
         stopped = stopped | blocked | ~moved
         xy = jnp.where(stopped, xy, next_xy)
         return (xy, obstacles, stopped), xy
 
-    start = (state.pose[:2], state.obstacles, jnp.bool_(False))
+    start = (state.pose[:2], obstacles, jnp.bool_(False))
     (xy, obstacles, stopped), visited = jax.lax.scan(advance, start, path)
     hits = jax.vmap(
         lambda p: base_collides(spec.grid, truth, p, radius, level=spec.candidates.level)

@@ -18,7 +18,10 @@ the GPIS variance (`jax.grad` of `surrogate` with respect to a `Decision`'s view
 
 Weights stay non-negative by a softplus parameterisation, ``w = softplus(θ)``; `fit` maximises
 the mean ``J`` over training decisions with optax (Adam), with a small pull towards the initial
-(hand-set) weights so that weights the decisions do not inform stay where they were.
+(hand-set) weights so that weights the decisions do not inform stay where they were. A one-decision
+surrogate cannot see what travel distance and the failure penalty are for (paths, and views that
+keep failing over the next cycles), so `TRAINABLE` fits only the other four: fitted freely at
+thesis size, the failure weight fell to a third and a held-out run stayed at a failing view.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from nbv.grid import cell_centres
 from nbv.mapview import MapView, surface_normals
 from nbv.robot import RobotSpec, camera_pose
 from nbv.utility import (
+    FACTORS,
     BrickBelief,
     FailureMemory,
     UtilitySpec,
@@ -48,6 +52,7 @@ from nbv.utility import (
 )
 
 __all__ = [
+    "TRAINABLE",
     "Decision",
     "FitResult",
     "coverage_gain",
@@ -60,6 +65,10 @@ __all__ = [
     "surrogate",
     "weights_from_params",
 ]
+
+
+# The factors a one-decision surrogate informs (see `fit`'s `trainable`).
+TRAINABLE = ("info_gain", "frontier", "manipulability", "pick_order")
 
 
 class Decision(eqx.Module):
@@ -202,6 +211,18 @@ def mean_surrogate(
     return jnp.mean(jax.lax.map(one, decisions, batch_size=chunk))
 
 
+def _trainable_mask(trainable: tuple[str, ...] | None) -> Array:
+    """`bool[6]`, True for the factors `fit` may change."""
+    if trainable is None:
+        return jnp.ones(len(FACTORS), bool)
+    unknown = [f for f in trainable if f not in FACTORS]
+    if unknown or not trainable:
+        raise ValueError(
+            f"trainable must name some of the factors {FACTORS}, got {tuple(trainable)!r}"
+        )
+    return jnp.asarray([f in trainable for f in FACTORS])
+
+
 def inverse_softplus(w: Array) -> Array:
     """``θ`` with ``softplus(θ) = w`` (``w > 0``; tiny weights are floored at 1e-4)."""
     w = jnp.maximum(w, 1e-4)
@@ -225,6 +246,7 @@ def fit(
     temperature: float = 0.3,
     pick_weight: float = 1.0,
     prior_strength: float = 1e-3,
+    trainable: tuple[str, ...] | None = None,
     chunk: int = 8,
 ) -> FitResult:
     """Fit the weights on a batch of decisions (a `Decision` with a leading axis).
@@ -240,6 +262,11 @@ def fit(
     - `robot`, `spec`: as for the utility.
     - `steps`, `learning_rate`: Adam's steps and rate.
     - `temperature`, `pick_weight`: of the surrogate.
+    - `trainable`: static, the factors (names in `nbv.utility.FACTORS`) whose weights are
+        fitted; the others stay at `init`. None fits all six. The surrogate scores one
+        decision, so it has no evidence on factors whose purpose spans cycles or paths: the
+        failure penalty (not returning to a view that keeps failing) and travel distance
+        (time, and obstacles passed on the way); `TRAINABLE` leaves them out.
     - `chunk`: static, decisions whose weight-free parts (factor scores, coverage gains, pick
         successes) are computed at once. Memory grows with it: one thesis-sized decision (a
         90 x 90 grid, 50 candidates) takes about 140 MB, so 240 at once would not fit a laptop.
@@ -250,6 +277,7 @@ def fit(
     robot = RobotSpec() if robot is None else robot
     spec = UtilitySpec() if spec is None else spec
     theta0 = inverse_softplus(init.as_array())
+    free = _trainable_mask(trainable).astype(theta0.dtype)
 
     # Factor scores, coverage gains and pick successes do not depend on the weights.
     def fixed(d):
@@ -262,7 +290,7 @@ def fit(
         normalised, targets, valid = batch
 
         def objective(theta):
-            w = weights_from_params(theta)
+            w = weights_from_params(theta0 + free * (theta - theta0))
             pi = jax.vmap(lambda n, v: policy_from_scores(n, v, w, spec, temperature))(
                 normalised, valid
             )
@@ -275,7 +303,7 @@ def fit(
     held = None if validation is None else objective_of(fixed_all(validation))
 
     def loss(theta):
-        return -train(theta) + prior_strength * jnp.sum((theta - theta0) ** 2)
+        return -train(theta) + prior_strength * jnp.sum((free * (theta - theta0)) ** 2)
 
     optimiser = optax.adam(learning_rate)
 
@@ -288,6 +316,9 @@ def fit(
         return (new, opt_state), (-value, new)
 
     (theta, _), (history, path) = jax.lax.scan(step, (theta0, optimiser.init(theta0)), None, steps)
+    # Frozen weights get zero gradients, so Adam leaves them; pin them exactly all the same.
+    theta = theta0 + free * (theta - theta0)
+    path = theta0[None] + free[None] * (path - theta0[None])
     if held is None:
         return FitResult(weights_from_params(theta), history)
     path = jnp.concatenate([theta0[None], path])

@@ -113,3 +113,37 @@ def test_no_selection_does_not_move():
     moved, hit = drive(state, none, cands, jnp.asarray(hidden_block()), SPEC)
     assert not bool(hit)
     np.testing.assert_array_equal(np.asarray(moved.pose), np.asarray(state.pose))
+
+
+def north_wall() -> np.ndarray:
+    """The mapped pile at the origin and a wall north of it out to the grid's edge: the
+    shortest way round from west to east, and any bulge of it, runs into the wall."""
+    xy = np.asarray(cell_centres(GRID))
+    h = np.where(np.hypot(xy[..., 0], xy[..., 1]) < 0.4, 0.3, 0.0)
+    wall = (np.abs(xy[..., 0]) < 0.3) & (xy[..., 1] > 0.5)
+    return np.where(wall, 0.2, h)
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_detours_take_the_open_way_round_a_seen_wall(jit):
+    state, sel, cands = round_trip()
+    truth = jnp.asarray(north_wall())
+    seen = eqx.tree_at(lambda s: s.obstacles, state, truth > 0.1)  # the laser has seen it
+    go = eqx.filter_jit(drive) if jit else drive
+    direct, _ = go(seen, sel, cands, truth, SPEC)
+    assert np.hypot(*(np.asarray(direct.pose[:2]) - np.asarray(sel.pose[:2]))) > 0.5
+    assert int(direct.failures.count) == 1  # stopped at the wall: the view failed
+    spec = dataclasses.replace(SPEC, detours=(0.5, 1.0))
+    moved, hit = go(seen, sel, cands, truth, spec)
+    assert not bool(hit) and int(moved.failures.count) == 0
+    np.testing.assert_allclose(np.asarray(moved.pose), np.asarray(sel.pose), atol=1e-5)
+
+
+def test_detours_keep_the_direct_path_when_it_is_open():
+    state, sel, cands = round_trip()
+    truth = jnp.asarray(np.where(np.asarray(hidden_block()) == 0.3, 0.3, 0.0))  # no block
+    direct, _ = drive(state, sel, cands, truth, SPEC)
+    spec = dataclasses.replace(SPEC, detours=(0.5, 1.0))
+    moved, _ = drive(state, sel, cands, truth, spec)
+    np.testing.assert_allclose(np.asarray(moved.pose), np.asarray(direct.pose), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(moved.obstacles), np.asarray(direct.obstacles))

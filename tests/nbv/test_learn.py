@@ -142,3 +142,23 @@ def test_chunked_fit_and_mean_surrogate_match_the_whole_batch(x64, decisions):
     want = jnp.mean(jax.vmap(lambda d: surrogate(d, init, robot=ROBOT, spec=USPEC))(decisions))
     got = jax.jit(lambda d: mean_surrogate(d, init, robot=ROBOT, spec=USPEC, chunk=3))(decisions)
     assert float(got) == pytest.approx(float(want), rel=1e-12)
+
+
+def test_fit_holds_the_weights_it_does_not_train(x64, decisions):
+    init = UtilityWeights.from_array(jnp.asarray([1.0, 0.8, 1.1, 2.0, 1.2, 0.7]))
+    result = fit(
+        decisions,
+        init,
+        robot=ROBOT,
+        spec=USPEC,
+        steps=20,
+        learning_rate=0.1,
+        trainable=("info_gain", "frontier", "manipulability", "pick_order"),
+    )
+    w, w0 = np.asarray(result.weights.as_array()), np.asarray(init.as_array())
+    np.testing.assert_allclose(w[4:], w0[4:], rtol=1e-12)  # travel and failure stay
+    assert np.abs(w[:4] - w0[:4]).max() > 1e-3  # the others move
+    free = fit(decisions, init, robot=ROBOT, spec=USPEC, steps=20, learning_rate=0.1)
+    assert np.abs(np.asarray(free.weights.as_array())[4:] - w0[4:]).max() > 1e-3
+    with pytest.raises(ValueError, match="trainable"):
+        fit(decisions, init, robot=ROBOT, spec=USPEC, steps=2, trainable=("speed",))
