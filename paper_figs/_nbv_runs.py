@@ -89,7 +89,8 @@ def case_model(k: int, quick: bool):
     return _MODELS[key]
 
 
-def episode_spec(quick: bool) -> EpisodeSpec:
+def episode_spec(quick: bool, detours: tuple[float, ...] = ()) -> EpisodeSpec:
+    """The episode options of the experiments (`detours`: `EpisodeSpec.detours`)."""
     s = SETTINGS[quick]
     return EpisodeSpec(
         grid=GroundGrid.around([0.0, 0.0], s["half"], 0.1),
@@ -104,6 +105,7 @@ def episode_spec(quick: bool) -> EpisodeSpec:
         cycles=s["cycles"],
         pick_steps=s["pick_steps"],
         noise=D435,
+        detours=tuple(detours),
     )
 
 
@@ -111,11 +113,11 @@ _STAGES: dict = {}
 _SETTLE: dict = {}
 
 
-def stages_for(model, quick: bool) -> Stages:
-    """The compiled stages of a model (one set per model)."""
-    key = (id(model), quick)
+def stages_for(model, quick: bool, detours: tuple[float, ...] = ()) -> Stages:
+    """The compiled stages of a model (one set per model and options)."""
+    key = (id(model), quick, tuple(detours))
     if key not in _STAGES:
-        _STAGES[key] = Stages(model, episode_spec(quick))
+        _STAGES[key] = Stages(model, episode_spec(quick, detours))
     return _STAGES[key]
 
 
@@ -198,11 +200,12 @@ def run_slots(
     weights: Sequence[UtilityWeights] | None = None,
     record: bool = False,
     cycles: int | None = None,
+    detours: tuple[float, ...] = (),
 ) -> dict:
     """Per-cycle records (numpy ``[T, slots]``) of `method` on the slots (cached as `name`).
 
     `weights` are per slot (default: all 1). With ``record=True`` the NBV decisions come back
-    too (``"decisions"``, leading axes ``[T, slots]``). In quick mode the slots run in batches
+    too (``"decisions"``, leading axes ``[T, slots]``). `detours`: `EpisodeSpec.detours`. In quick mode the slots run in batches
     of `QUICK_BATCH` (the last one padded; padding slots are dropped).
     """
     slots = list(slots)
@@ -221,18 +224,19 @@ def run_slots(
                 quick,
                 record,
                 cycles,
+                detours,
             )
         )
     return _concat(parts)
 
 
-def _run_batch(out, name, slots, weights, method, quick, record, cycles) -> dict:
+def _run_batch(out, name, slots, weights, method, quick, record, cycles, detours=()) -> dict:
     real = len(slots)
     padded = pad_slots(list(slots), quick)
 
     def compute():
         model, _, _ = case_model(padded[0][0], quick)
-        stages = stages_for(model, quick)
+        stages = stages_for(model, quick, detours)
         sims = slot_piles(out, padded, quick)
         start = jnp.asarray(np.stack([start_pose(k, r, quick) for k, r in padded]), sims.qpos.dtype)
         w = list(weights) + [weights[-1]] * (len(padded) - real)

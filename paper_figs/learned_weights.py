@@ -3,10 +3,12 @@
 The thesis sets the weights of its utility by hand. `nbv.learn` fits them to a differentiable
 surrogate of the episode objective (softmax policy over the candidates; expected coverage gain
 and pick success; gradients through the GPIS variance), keeping them non-negative by a softplus.
-Training decisions are every NBV decision of ours in Table 4.2's runs (the hand-set weights);
+Only the four weights a one-decision surrogate informs are fitted (`nbv.learn.TRAINABLE`);
+travel and the failure penalty stay hand-set. Training decisions are every NBV decision of ours in Table 4.2's runs (the hand-set weights);
 case 3's decisions are held back for early stopping (the step with the best validation
 objective is kept, the hand-set weights if none beats them); the fitted weights then run on
-held-out scenes (new drops) beside the hand-set ones, same scenes, same budget.
+held-out scenes (new drops) beside the hand-set ones, same scenes, same budget, both with the
+base's detours round seen obstacles (`DETOURS`).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nbv.learn import fit, mean_surrogate  # noqa: E402
+from nbv.learn import TRAINABLE, fit, mean_surrogate  # noqa: E402
 from nbv.utility import FACTORS, THESIS_NAMES, UtilityWeights  # noqa: E402
 from paper_figs._nbv_runs import (  # noqa: E402
     CASES,
@@ -34,6 +36,10 @@ from paper_figs._nbv_runs import (  # noqa: E402
 from paper_figs.registry import Row  # noqa: E402
 
 TITLE = "Learned utility weights vs hand-set ones on held-out scenes"
+# Both weightings run on the held-out scenes with the base's detours round seen obstacles: at
+# thesis size, without them, one held-out run's base stood trapped by a seen obstacle for 22
+# cycles (every view past it failed in turn), which says nothing about the weights.
+DETOURS = (0.5, 1.0)
 
 
 def _flatten(decisions):
@@ -58,6 +64,7 @@ def learned(out: Path, quick: bool) -> dict:
             robot=spec.robot,
             spec=spec.utility,
             steps=60 if quick else 300,
+            trainable=TRAINABLE,
         )
         j = jax.jit(lambda d, w: mean_surrogate(d, w, robot=spec.robot, spec=spec.utility))
         return {
@@ -73,7 +80,7 @@ def learned(out: Path, quick: bool) -> dict:
             "validation_decisions": int(held_back.current.shape[0]),
         }
 
-    return cached(out, f"nbv_learned_v2_{'quick' if quick else 'full'}", compute)
+    return cached(out, f"nbv_learned_v3_{'quick' if quick else 'full'}", compute)
 
 
 def run(quick: bool, out: Path) -> list[Row]:
@@ -90,7 +97,15 @@ def run(quick: bool, out: Path) -> list[Row]:
         n = len(slots)
         per_slot = [UtilityWeights()] * n + [weights] * n
         tag = "_".join(f"{w:.3f}" for w in fitted["weights"])
-        r = run_slots(out, f"heldout{g}_{tag}", slots + slots, "ours", quick, weights=per_slot)
+        r = run_slots(
+            out,
+            f"heldout{g}_{tag}_detours",
+            slots + slots,
+            "ours",
+            quick,
+            weights=per_slot,
+            detours=DETOURS,
+        )
         hand_b += list(r["bricks_percent"][-1, :n])
         learn_b += list(r["bricks_percent"][-1, n:])
         hand_m += list(r["coverage_percent"][-1, :n])
