@@ -29,7 +29,11 @@ last is the target) overlaps the *true* pile footprint (the map may be wrong); c
 counted. The base's planar laser (`EpisodeSpec.laser`, `nbv.laser`) scans at every path sample:
 what it has seen joins the footprint the candidates are made from, and the base stops before a
 step onto a seen obstacle (the navigation of a real base). Without it (``laser=None``) the base
-drives on through whatever the map has not seen.
+drives on through whatever the map has not seen. With `EpisodeSpec.detours` the base looks
+before it sets off and, when a seen obstacle blocks that path, takes the first open one of the
+path bulged outwards and the long way round; without them (the default, with which the
+thesis-sized results were run) a base whose every path starts into a seen obstacle stays where
+it is, and every view it then wants fails in turn.
 
 **Picks.** The robot picks the highest known brick within the arm's reach (`select.choose_brick`,
 the thesis' rule). With `EpisodeSpec.pick_uncovered` it also knows each seen brick's footprint and
