@@ -18,7 +18,8 @@
   baseline (`OctoMapMapper`, `FRONTIER_ONLY`);
 - the loop: `EpisodeSpec`, `Stages`, `run_episodes` (methods ``"ours"``, ``"frontier"``,
   ``"random"``), `CycleRecord`, `EpisodeResult`;
-- learned weights: `Decision`, `surrogate`, `fit`.
+- learned weights: `Decision`, `surrogate`, `fit` (`TRAINABLE`: the weights it fits by default
+  in `paper_figs`).
 """
 
 from nbv import status
@@ -48,7 +49,7 @@ from nbv.gpis_adapter import (
 )
 from nbv.grid import GroundGrid, bilinear, cell_centres
 from nbv.laser import LaserSpec, laser_scan, update_obstacles
-from nbv.learn import Decision, FitResult, fit, surrogate
+from nbv.learn import TRAINABLE, Decision, FitResult, fit, surrogate
 from nbv.mapview import MapView
 from nbv.metrics import (
     EpisodeMetrics,
@@ -86,6 +87,7 @@ __all__ = [
     "FRONTIER_ONLY",
     "METHODS",
     "THESIS_NAMES",
+    "TRAINABLE",
     "AgentState",
     "LaserSpec",
     "laser_scan",

@@ -418,7 +418,9 @@ def _paths(
     if not len(spec.detours):
         return one(short, bulges[0])[None]
     long = short - jnp.sign(short) * 2 * jnp.pi
-    turns = jnp.concatenate([jnp.broadcast_to(short, bulges.shape), jnp.broadcast_to(long, bulges.shape)])
+    turns = jnp.concatenate(
+        [jnp.broadcast_to(short, bulges.shape), jnp.broadcast_to(long, bulges.shape)]
+    )
     return jax.vmap(one)(turns, jnp.concatenate([bulges, bulges]))
 
 

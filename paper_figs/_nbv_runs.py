@@ -205,8 +205,9 @@ def run_slots(
     """Per-cycle records (numpy ``[T, slots]``) of `method` on the slots (cached as `name`).
 
     `weights` are per slot (default: all 1). With ``record=True`` the NBV decisions come back
-    too (``"decisions"``, leading axes ``[T, slots]``). `detours`: `EpisodeSpec.detours`. In quick mode the slots run in batches
-    of `QUICK_BATCH` (the last one padded; padding slots are dropped).
+    too (``"decisions"``, leading axes ``[T, slots]``). `detours`: `EpisodeSpec.detours`. In
+    quick mode the slots run in batches of `QUICK_BATCH` (the last one padded; padding slots
+    are dropped).
     """
     slots = list(slots)
     weights = list(weights) if weights is not None else [UtilityWeights()] * len(slots)

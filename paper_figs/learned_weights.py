@@ -4,11 +4,11 @@ The thesis sets the weights of its utility by hand. `nbv.learn` fits them to a d
 surrogate of the episode objective (softmax policy over the candidates; expected coverage gain
 and pick success; gradients through the GPIS variance), keeping them non-negative by a softplus.
 Only the four weights a one-decision surrogate informs are fitted (`nbv.learn.TRAINABLE`);
-travel and the failure penalty stay hand-set. Training decisions are every NBV decision of ours in Table 4.2's runs (the hand-set weights);
-case 3's decisions are held back for early stopping (the step with the best validation
-objective is kept, the hand-set weights if none beats them); the fitted weights then run on
-held-out scenes (new drops) beside the hand-set ones, same scenes, same budget, both with the
-base's detours round seen obstacles (`DETOURS`).
+travel and the failure penalty stay hand-set. Training decisions are every NBV decision of ours
+in Table 4.2's runs (the hand-set weights); case 3's decisions are held back for early stopping
+(the step with the best validation objective is kept, the hand-set weights if none beats them);
+the fitted weights then run on held-out scenes (new drops) beside the hand-set ones, same
+scenes, same budget, both with the base's detours round seen obstacles (`DETOURS`).
 """
 
 from __future__ import annotations
