@@ -424,9 +424,11 @@ def _paths(
     return jax.vmap(one)(turns, jnp.concatenate([bulges, bulges]))
 
 
-def _steps_blocked(seen: Float[Array, "H W"], here: Array, there: Array) -> Bool[Array, "..."]:
-    """A step onto a seen obstacle, unless the base already stands on one and the step does
-    not take it deeper (a brick rolled against it must not pin it for good)."""
+def _steps_blocked(here: Int[Array, "..."], there: Int[Array, "..."]) -> Bool[Array, "..."]:
+    """Whether a step is blocked, from a base disc with `here` samples on seen obstacles
+    (`base_overlap`) to one with `there`: it is when it steps onto one, unless the base
+    already stands on one and the step does not take it deeper (a brick rolled against the
+    base must not pin it for good)."""
     return (there > 0) & ((here == 0) | (there > here))
 
 
@@ -442,7 +444,7 @@ def _path_open(
     overlap = jax.vmap(
         lambda p: base_overlap(spec.grid, seen, p, spec.robot.base_radius, level=0.5)
     )(points)
-    return ~jnp.any(_steps_blocked(seen, overlap[:-1], overlap[1:]))
+    return ~jnp.any(_steps_blocked(overlap[:-1], overlap[1:]))
 
 
 def drive(
@@ -490,7 +492,7 @@ def drive(
         seen = obstacles.astype(truth.dtype)
         here = base_overlap(spec.grid, seen, xy, radius, level=0.5)
         there = base_overlap(spec.grid, seen, next_xy, radius, level=0.5)
-        blocked = _steps_blocked(seen, here, there)
+        blocked = _steps_blocked(here, there)
         stopped = stopped | blocked | ~moved
         xy = jnp.where(stopped, xy, next_xy)
         return (xy, obstacles, stopped), xy
