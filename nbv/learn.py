@@ -290,7 +290,7 @@ def fit(
         normalised, targets, valid = batch
 
         def objective(theta):
-            w = weights_from_params(theta0 + free * (theta - theta0))
+            w = weights_from_params(theta)
             pi = jax.vmap(lambda n, v: policy_from_scores(n, v, w, spec, temperature))(
                 normalised, valid
             )
@@ -303,7 +303,7 @@ def fit(
     held = None if validation is None else objective_of(fixed_all(validation))
 
     def loss(theta):
-        return -train(theta) + prior_strength * jnp.sum((free * (theta - theta0)) ** 2)
+        return -train(theta) + prior_strength * jnp.sum((theta - theta0) ** 2)
 
     optimiser = optax.adam(learning_rate)
 
@@ -311,14 +311,12 @@ def fit(
     def step(carry, _):
         theta, opt_state = carry
         value, grad = jax.value_and_grad(loss)(theta)
+        grad = free * grad  # held weights: zero gradients, so Adam's steps leave them exactly
         updates, opt_state = optimiser.update(grad, opt_state, theta)
         new = optax.apply_updates(theta, updates)
         return (new, opt_state), (-value, new)
 
     (theta, _), (history, path) = jax.lax.scan(step, (theta0, optimiser.init(theta0)), None, steps)
-    # Frozen weights get zero gradients, so Adam leaves them; pin them exactly all the same.
-    theta = theta0 + free * (theta - theta0)
-    path = theta0[None] + free[None] * (path - theta0[None])
     if held is None:
         return FitResult(weights_from_params(theta), history)
     path = jnp.concatenate([theta0[None], path])
