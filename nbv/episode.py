@@ -476,6 +476,7 @@ def drive(
         # Look first, then take the first path the obstacles seen leave open (the direct one
         # if none does): a base whose direct path starts into a seen obstacle is otherwise
         # stuck where it stands for good, as every view past the obstacle fails in turn.
+        # (This scan sees what the pick changed; the first step's scan below repeats it.)
         obstacles = _scan(obstacles, truth, state.pose, spec)
         open_ = jax.vmap(lambda p: _path_open(obstacles, state.pose[:2], p, spec))(paths)
         path = paths[jnp.where(jnp.any(open_), jnp.argmax(open_), 0)]
