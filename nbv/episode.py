@@ -415,7 +415,7 @@ def _paths(
         return centre[None, :] + jnp.stack([r * jnp.cos(a), r * jnp.sin(a)], -1)
 
     bulges = jnp.asarray((0.0, *spec.detours), start.dtype)
-    if not len(spec.detours):
+    if not spec.detours:
         return one(short, bulges[0])[None]
     long = short - jnp.sign(short) * 2 * jnp.pi
     turns = jnp.concatenate(
@@ -472,7 +472,7 @@ def drive(
     radius = spec.robot.base_radius
     paths = _paths(state.pose[:2], target, centre, index, candidates, spec)
     obstacles = state.obstacles
-    if len(spec.detours):
+    if spec.detours:
         # Look first, then take the first path the obstacles seen leave open (the direct one
         # if none does): a base whose direct path starts into a seen obstacle is otherwise
         # stuck where it stands for good, as every view past the obstacle fails in turn.
