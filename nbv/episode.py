@@ -51,6 +51,7 @@ from where, while the camera's free-space test cannot see past most of a pile's 
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -142,7 +143,10 @@ class EpisodeSpec(eqx.Module):
     of reach from the pile's edge, and views that reach one are few. `detours` (static, metres;
     default ``()``: the direct path only): when obstacles the laser has seen block the direct
     path round the pile, the base tries that path bulged outwards by each of these distances,
-    then the long way round (`drive`).
+    then the long way round (`drive`). `close_in` (static, metres; default ``()``: the ring at
+    `candidates.standoff` only): when known bricks remain but no valid candidate has one in
+    the arm's reach, the candidates are rebuilt at the first of these stand-offs at which one
+    has (`_scene_candidates`).
     """
 
     grid: GroundGrid
@@ -166,6 +170,7 @@ class EpisodeSpec(eqx.Module):
     forget_margin: float | Array = 0.03
     pick_uncovered: bool = eqx.field(static=True, default=False)
     detours: tuple[float, ...] = eqx.field(static=True, default=())
+    close_in: tuple[float, ...] = eqx.field(static=True, default=())
 
 
 class AgentState(eqx.Module):
@@ -322,6 +327,12 @@ def _known_bricks(
     return BrickBelief.from_poses(position, rotation, jnp.asarray(model.extents), valid)
 
 
+def _offers_a_brick(cands: Candidates, belief: BrickBelief, robot: RobotSpec) -> Bool[Array, " K"]:
+    """Valid candidates with a known brick in the arm's reach."""
+    reach = jax.vmap(lambda pose: jnp.any(brick_reachable(pose, belief, robot)))(cands.pose)
+    return cands.valid & reach
+
+
 def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_on: bool):
     # The laser's obstacles are known footprint at the scan height: candidates stand clear of
     # them, and the contour the base drives around encloses them.
@@ -329,9 +340,25 @@ def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_
     scan_height = 0.0 if spec.laser is None else spec.laser.height
     field = jnp.where(seen, jnp.maximum(view.height, scan_height), view.height)
     known = jnp.where(seen, 1.0, view.known)
-    cands = scene_candidates(
-        view.grid, field, known, max_piles=spec.max_piles, spec=spec.candidates
-    )
+
+    def ring(candidate_spec):
+        return scene_candidates(
+            view.grid, field, known, max_piles=spec.max_piles, spec=candidate_spec
+        )
+
+    cands = ring(spec.candidates)
+    if spec.close_in:
+        # The arm reaches ``reach_max + arm_offset - standoff`` (0.3 m by default) inside the
+        # contour: the last bricks of a wide pile, deep inside it, lie beyond every view of
+        # the ring, and picks from it fail cycle after cycle (Table 4.2's case 2, held-out
+        # scenes). A closer ring, only then, keeps the thesis' views whenever they offer one.
+        offers = _offers_a_brick(cands, state.belief, spec.robot)
+        for standoff in spec.close_in:
+            closer = ring(eqx.tree_at(lambda c: c.standoff, spec.candidates, standoff))
+            closer_offers = _offers_a_brick(closer, state.belief, spec.robot)
+            swap = ~jnp.any(offers) & jnp.any(closer_offers)
+            cands = jax.tree.map(functools.partial(jnp.where, swap), closer, cands)
+            offers = jnp.where(swap, closer_offers, offers)
     if move_on:
         d = cands.pose[:, :2] - state.pose[None, :2]
         far = jnp.sum(d * d, -1) > spec.min_move**2

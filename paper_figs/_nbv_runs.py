@@ -89,8 +89,10 @@ def case_model(k: int, quick: bool):
     return _MODELS[key]
 
 
-def episode_spec(quick: bool, detours: tuple[float, ...] = ()) -> EpisodeSpec:
-    """The episode options of the experiments (`detours`: `EpisodeSpec.detours`)."""
+def episode_spec(
+    quick: bool, detours: tuple[float, ...] = (), close_in: tuple[float, ...] = ()
+) -> EpisodeSpec:
+    """The episode options of the experiments (`detours`, `close_in`: `EpisodeSpec`'s)."""
     s = SETTINGS[quick]
     return EpisodeSpec(
         grid=GroundGrid.around([0.0, 0.0], s["half"], 0.1),
@@ -106,6 +108,7 @@ def episode_spec(quick: bool, detours: tuple[float, ...] = ()) -> EpisodeSpec:
         pick_steps=s["pick_steps"],
         noise=D435,
         detours=tuple(detours),
+        close_in=tuple(close_in),
     )
 
 
@@ -113,11 +116,13 @@ _STAGES: dict = {}
 _SETTLE: dict = {}
 
 
-def stages_for(model, quick: bool, detours: tuple[float, ...] = ()) -> Stages:
+def stages_for(
+    model, quick: bool, detours: tuple[float, ...] = (), close_in: tuple[float, ...] = ()
+) -> Stages:
     """The compiled stages of a model (one set per model and options)."""
-    key = (id(model), quick, tuple(detours))
+    key = (id(model), quick, tuple(detours), tuple(close_in))
     if key not in _STAGES:
-        _STAGES[key] = Stages(model, episode_spec(quick, detours))
+        _STAGES[key] = Stages(model, episode_spec(quick, detours, close_in))
     return _STAGES[key]
 
 
@@ -201,11 +206,12 @@ def run_slots(
     record: bool = False,
     cycles: int | None = None,
     detours: tuple[float, ...] = (),
+    close_in: tuple[float, ...] = (),
 ) -> dict:
     """Per-cycle records (numpy ``[T, slots]``) of `method` on the slots (cached as `name`).
 
     `weights` are per slot (default: all 1). With ``record=True`` the NBV decisions come back
-    too (``"decisions"``, leading axes ``[T, slots]``). `detours`: `EpisodeSpec.detours`. In
+    too (``"decisions"``, leading axes ``[T, slots]``). `detours`, `close_in`: `EpisodeSpec`'s. In
     quick mode the slots run in batches of `QUICK_BATCH` (the last one padded; padding slots
     are dropped).
     """
@@ -226,18 +232,21 @@ def run_slots(
                 record,
                 cycles,
                 detours,
+                close_in,
             )
         )
     return _concat(parts)
 
 
-def _run_batch(out, name, slots, weights, method, quick, record, cycles, detours=()) -> dict:
+def _run_batch(
+    out, name, slots, weights, method, quick, record, cycles, detours=(), close_in=()
+) -> dict:
     real = len(slots)
     padded = pad_slots(list(slots), quick)
 
     def compute():
         model, _, _ = case_model(padded[0][0], quick)
-        stages = stages_for(model, quick, detours)
+        stages = stages_for(model, quick, detours, close_in)
         sims = slot_piles(out, padded, quick)
         start = jnp.asarray(np.stack([start_pose(k, r, quick) for k, r in padded]), sims.qpos.dtype)
         w = list(weights) + [weights[-1]] * (len(padded) - real)
