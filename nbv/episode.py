@@ -47,6 +47,13 @@ they were seen at, and forgotten when a pick of them fails. A picked brick's poi
 with it (`EpisodeSpec.forget_picked`, in every method's map): the robot knows what it lifted and
 from where, while the camera's free-space test cannot see past most of a pile's upper layers (see
 `nbv.gpis_adapter.forget_box`). Bricks that fell are left to that test.
+
+**Closer views.** From a candidate of the thesis' ring (`CandidateSpec.standoff`, 0.85 m) the
+arm reaches ``reach_max + arm_offset - standoff`` = 0.3 m inside the mapped contour, so the last
+bricks of a wide pile can lie beyond every view. With `EpisodeSpec.close_in` the candidates are
+then, and only then (known bricks remain, no valid candidate has one in reach), rebuilt at the
+first of those stand-offs at which one has; otherwise the robot fails one pick after another
+until a change of the map moves a candidate within reach. Off by default, as with `detours`.
 """
 
 from __future__ import annotations
