@@ -335,9 +335,8 @@ def _known_bricks(
 
 
 def _offers_a_brick(cands: Candidates, belief: BrickBelief, robot: RobotSpec) -> Bool[Array, " K"]:
-    """Valid candidates with a known brick in the arm's reach."""
-    reach = jax.vmap(lambda pose: jnp.any(brick_reachable(pose, belief, robot)))(cands.pose)
-    return cands.valid & reach
+    """Valid candidates from which the pick would have a brick to try (`choose_brick`)."""
+    return cands.valid & jax.vmap(lambda pose: choose_brick(pose, belief, robot).valid)(cands.pose)
 
 
 def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_on: bool):
@@ -359,13 +358,14 @@ def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_
         # contour: the last bricks of a wide pile, deep inside it, lie beyond every view of
         # the ring, and picks from it fail cycle after cycle (Table 4.2's case 2, held-out
         # scenes). A closer ring, only then, keeps the thesis' views whenever they offer one.
-        offers = _offers_a_brick(cands, state.belief, spec.robot)
-        for standoff in spec.close_in:
-            closer = ring(eqx.tree_at(lambda c: c.standoff, spec.candidates, standoff))
-            closer_offers = _offers_a_brick(closer, state.belief, spec.robot)
-            swap = ~jnp.any(offers) & jnp.any(closer_offers)
-            cands = jax.tree.map(functools.partial(jnp.where, swap), closer, cands)
-            offers = jnp.where(swap, closer_offers, offers)
+        standoffs = jnp.asarray(spec.close_in, field.dtype)
+        rings = jax.vmap(lambda d: ring(eqx.tree_at(lambda c: c.standoff, spec.candidates, d)))(
+            standoffs
+        )
+        offering = jax.vmap(lambda c: jnp.any(_offers_a_brick(c, state.belief, spec.robot)))(rings)
+        closest = jax.tree.map(lambda a: a[jnp.argmax(offering)], rings)  # the first that offers
+        swap = ~jnp.any(_offers_a_brick(cands, state.belief, spec.robot)) & jnp.any(offering)
+        cands = jax.tree.map(functools.partial(jnp.where, swap), closest, cands)
     if move_on:
         d = cands.pose[:, :2] - state.pose[None, :2]
         far = jnp.sum(d * d, -1) > spec.min_move**2
