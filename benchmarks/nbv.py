@@ -40,6 +40,11 @@ def parse_args(argv=None):
     parser.add_argument("--cycle-batch", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-cycle", action="store_true", help="skip the cycle benchmark")
+    parser.add_argument(
+        "--options",
+        action="store_true",
+        help="also time ours' cycle with detours (0.5, 1.0) and close_in (0.65, 0.5)",
+    )
     parser.add_argument("--float64", action="store_true")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -211,7 +216,50 @@ def bench_cycle(args):
         rows[0]["cycle_per_scene_ms"], 1e-9
     )
     rows.append(stage_breakdown(stages, sims, start, args.repeats))
+    if args.options:
+        rows += bench_options(model, spec, sims, start, args)
     return rows
+
+
+def bench_options(model, spec, sims, start, args):
+    """Ours' cycle and stages with the base's detours and the closer rings switched on.
+
+    The closer rings are built every cycle and chosen by a `where` (one shape for the batch), so
+    their cost is paid whether or not a scene needs them.
+    """
+    import dataclasses
+
+    import jax
+
+    from nbv.episode import Stages, run_episodes
+
+    spec = dataclasses.replace(spec, detours=(0.5, 1.0), close_in=(0.65, 0.5))
+    stages = Stages(model, spec)
+    n = start.shape[0]
+
+    def episode(cycles):
+        jax.block_until_ready(run_episodes(stages, sims, start, method="ours", cycles=cycles).state)
+
+    t0 = time.perf_counter()
+    episode(1)
+    first = time.perf_counter() - t0
+    reps = max(1, args.repeats // 2)
+    cycle = median_time(lambda: episode(1), reps) - median_time(lambda: episode(0), reps)
+    row = {
+        "name": "cycle ours, detours + close_in",
+        "scenes": int(n),
+        "first_call_s": first,
+        "cycle_s": cycle,
+        "cycle_per_scene_ms": 1e3 * cycle / n,
+    }
+    print(
+        f"{row['name']:24s} {n:>6d} scenes   one cycle {cycle:8.2f} s "
+        f"({row['cycle_per_scene_ms']:.1f} ms/scene)   (first call {first:.0f} s)",
+        flush=True,
+    )
+    stage_row = stage_breakdown(stages, sims, start, args.repeats)
+    stage_row["name"] = "cycle stages (ours, detours + close_in)"
+    return [row, stage_row]
 
 
 def stage_breakdown(stages, sims, start, repeats):
