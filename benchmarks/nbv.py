@@ -57,8 +57,6 @@ def machine_info():
     return _machine.machine_info("nbv", "benchmarks")
 
 
-
-
 def synthetic_scenes(count, candidates, seed=0):
     """Views, candidates, poses, bricks and failure memories of `count` random pile scenes."""
     import jax
