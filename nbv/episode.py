@@ -53,7 +53,9 @@ arm reaches ``reach_max + arm_offset - standoff`` = 0.3 m inside the mapped cont
 bricks of a wide pile can lie beyond every view. With `EpisodeSpec.close_in` the candidates are
 then, and only then (known bricks remain, no valid candidate has one in reach), rebuilt at the
 first of those stand-offs at which one has; otherwise the robot fails one pick after another
-until a change of the map moves a candidate within reach. Off by default, as with `detours`.
+until a change of the map moves a candidate within reach. With `pick_uncovered` as well, a
+closer ring also replaces one whose views reach only covered bricks when it reaches an uncovered
+one. Off by default, as with `detours`.
 """
 
 from __future__ import annotations
@@ -91,6 +93,7 @@ from nbv.utility import (
     UtilitySpec,
     UtilityWeights,
     brick_reachable,
+    covered_bricks,
     utility,
 )
 from scenes import quat_to_matrix
@@ -153,7 +156,8 @@ class EpisodeSpec(eqx.Module):
     then the long way round (`drive`). `close_in` (static, metres; default ``()``: the ring at
     `candidates.standoff` only): when known bricks remain but no valid candidate has one in
     the arm's reach, the candidates are rebuilt at the first of these stand-offs at which one
-    has (`_scene_candidates`).
+    has (`_scene_candidates`); with `pick_uncovered`, also when the ring's views reach only
+    covered bricks and a closer ring reaches an uncovered one.
     """
 
     grid: GroundGrid
@@ -334,9 +338,13 @@ def _known_bricks(
     return BrickBelief.from_poses(position, rotation, jnp.asarray(model.extents), valid)
 
 
-def _offers_a_brick(cands: Candidates, belief: BrickBelief, robot: RobotSpec) -> Bool[Array, " K"]:
-    """Valid candidates from which the pick would have a brick to try (`choose_brick`)."""
-    return cands.valid & jax.vmap(lambda pose: choose_brick(pose, belief, robot).valid)(cands.pose)
+def _ring_offer(cands: Candidates, belief: BrickBelief, robot: RobotSpec) -> Int[Array, ""]:
+    """What the best view of a ring leaves the pick (`choose_brick`): 2 an uncovered brick,
+    1 only covered ones, 0 none. Without footprints no brick is covered: 2 or 0."""
+    choice = jax.vmap(lambda pose: choose_brick(pose, belief, robot))(cands.pose)
+    offers = cands.valid & choice.valid
+    uncovered = offers & ~covered_bricks(belief)[jnp.maximum(choice.index, 0)]
+    return jnp.where(jnp.any(uncovered), 2, jnp.where(jnp.any(offers), 1, 0))
 
 
 def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_on: bool):
@@ -362,10 +370,15 @@ def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_
         rings = jax.vmap(lambda d: ring(eqx.tree_at(lambda c: c.standoff, spec.candidates, d)))(
             standoffs
         )
-        offering = jax.vmap(lambda c: jnp.any(_offers_a_brick(c, state.belief, spec.robot)))(rings)
-        closest = jax.tree.map(lambda a: a[jnp.argmax(offering)], rings)  # the first that offers
-        swap = ~jnp.any(_offers_a_brick(cands, state.belief, spec.robot)) & jnp.any(offering)
-        cands = jax.tree.map(functools.partial(jnp.where, swap), closest, cands)
+        offer = jnp.concatenate(
+            [
+                _ring_offer(cands, state.belief, spec.robot)[None],
+                jax.vmap(lambda c: _ring_offer(c, state.belief, spec.robot))(rings),
+            ]
+        )
+        best = jnp.argmax(offer)  # the regular ring on a tie, else the first closer one
+        closest = jax.tree.map(lambda a: a[jnp.maximum(best - 1, 0)], rings)
+        cands = jax.tree.map(functools.partial(jnp.where, best > 0), closest, cands)
     if move_on:
         d = cands.pose[:, :2] - state.pose[None, :2]
         far = jnp.sum(d * d, -1) > spec.min_move**2

@@ -75,3 +75,25 @@ def test_no_known_brick_keeps_the_regular_ring():
     _, cands, _ = plan(view, state, UtilityWeights(), SPEC)
     _, same, _ = plan(view, state, UtilityWeights(), dataclasses.replace(SPEC, close_in=(0.5,)))
     np.testing.assert_array_equal(np.asarray(cands.pose), np.asarray(same.pose))
+
+
+def test_a_ring_that_reaches_only_covered_bricks_gives_way_to_one_that_reaches_the_top():
+    # Brick A near the east edge (the regular ring reaches it) holds up brick B, which lies
+    # 0.5 m inside: with footprints (`pick_uncovered`) A counts as covered, and the 0.5 m ring,
+    # whose views reach B, replaces the regular one; without them the regular ring stays.
+    view, state = wide_block((0.35, 0.0))
+    position = jnp.asarray([[0.35, 0.0, 0.3], [0.0, 0.0, 0.5]])
+    half_axis = jnp.asarray([[0.0, 0.2], [0.3, 0.0]])
+    with_feet = BrickBelief(position, jnp.ones(2, bool), half_axis, jnp.full(2, 0.1))
+    spec = dataclasses.replace(SPEC, close_in=(0.5,))
+    _, regular, _ = plan(view, state, UtilityWeights(), SPEC)
+    bare = eqx.tree_at(lambda s: s.belief, state, BrickBelief(position, jnp.ones(2, bool)))
+    _, same, _ = plan(view, bare, UtilityWeights(), spec)
+    np.testing.assert_array_equal(np.asarray(regular.pose), np.asarray(same.pose))
+    covered = eqx.tree_at(lambda s: s.belief, state, with_feet)
+    for go in (plan, eqx.filter_jit(plan)):
+        near, near_cands, _ = go(view, covered, UtilityWeights(), spec)
+        rel = np.asarray(near_cands.pose)[:, :2] - np.asarray(near_cands.midpoint)
+        np.testing.assert_allclose(np.hypot(rel[:, 0], rel[:, 1]), 0.5, atol=1e-5)
+        assert bool(near.valid)
+        assert reach(near.pose, (0.0, 0.0)) <= SPEC.robot.reach_max
