@@ -20,8 +20,8 @@ into one utility per candidate from a `UtilityWeights` pytree. Callers `jax.vmap
   to pick.
 - **pick order**: the height of the highest known brick within reach (Fig. 4.3c); picking from
   the top keeps the pile stable (without it, Table 4.1 shows more falls). A brick that another
-  known brick rests on (`covered_bricks`) does not count: the top within one view's reach may
-  hold up a brick beyond it.
+  known brick rests on (`covered_bricks`) does not count while some view reaches an uncovered
+  one: the top within one view's reach may hold up a brick beyond it.
 - **travel distance**: ``exp(-d / travel_scale)`` of the path length around the pile from the
   current base pose (arc length at the mean radius plus the radial change); short moves save time
   and pass fewer unknown obstacles (without it, Table 4.1 shows collisions).
@@ -442,20 +442,27 @@ def brick_reachable(
 
 
 def pick_order(
-    poses: Float[Array, "K 3"], bricks: BrickBelief, robot: RobotSpec
+    poses: Float[Array, "K 3"],
+    bricks: BrickBelief,
+    robot: RobotSpec,
+    valid: Bool[Array, " K"] | None = None,
 ) -> Float[Array, " K"]:
     """Height of the highest known brick within reach of each candidate (0 if none; Fig. 4.3c).
 
-    Covered bricks (`covered_bricks`, when the belief has footprints) do not count: the
-    brick a view offers is one that nothing rests on.
+    Covered bricks (`covered_bricks`, when the belief has footprints) do not count while some
+    `valid` candidate (default: every one) reaches an uncovered brick; when none does, they
+    count, as `nbv.select.choose_brick` then picks them too. Otherwise views that reach only
+    covered bricks would score as views that reach none, the factor would be 0 everywhere,
+    neutral, and the NBV could be a view with no brick at all: in Table 4.2's case 1 with
+    footprints and closer rings, 22 of 29 failed picks were such views, chosen while 4-22
+    candidates reached a (covered) brick.
     """
-    free = ~covered_bricks(bricks)
-
-    def one(pose):
-        ok = brick_reachable(pose, bricks, robot) & free
-        return jnp.max(jnp.where(ok, jnp.maximum(bricks.position[:, 2], 0.0), 0.0), initial=0.0)
-
-    return jax.vmap(one)(poses)
+    valid = jnp.ones(poses.shape[:1], bool) if valid is None else valid
+    reach = jax.vmap(lambda pose: brick_reachable(pose, bricks, robot))(poses)  # [K, B]
+    free = reach & ~covered_bricks(bricks)[None, :]
+    pool = jnp.where(jnp.any(free & valid[:, None]), free, reach)
+    height = jnp.maximum(bricks.position[:, 2], 0.0)
+    return jnp.max(jnp.where(pool, height[None, :], 0.0), axis=1, initial=0.0)
 
 
 def _polar(xy: Float[Array, "2"], centre: Float[Array, "2"]):
@@ -520,7 +527,7 @@ def factor_scores(
             gains[:, 0],
             gains[:, 1],
             manipulability(view, poses, robot, spec),
-            pick_order(poses, bricks, robot),
+            pick_order(poses, bricks, robot, candidates.valid),
             travel_score(poses, current, candidates.centre, spec),
             failure_penalty(poses, failures, spec),
         ],

@@ -194,4 +194,11 @@ def test_choose_brick_passes_over_a_covered_top_and_falls_back_when_all_are_cove
     poses = pose[None]
     assert float(PICK_ORDER(poses, bricks, ROBOT)[0]) == pytest.approx(0.1)
     assert float(PICK_ORDER(poses, plain, ROBOT)[0]) == pytest.approx(0.5)
-    assert float(PICK_ORDER(poses, only_covered, ROBOT)[0]) == 0.0
+    # No valid candidate reaches a free brick: covered ones count (as `choose_brick` picks them).
+    assert float(PICK_ORDER(poses, only_covered, ROBOT)[0]) == pytest.approx(0.5)
+    # A candidate 0.3 m closer reaches the free top (brick 1): the covered brick is out of the
+    # count, but only while that candidate is valid.
+    both = jnp.stack([pose, pose + jnp.asarray([0.3, 0.0, 0.0])])
+    np.testing.assert_allclose(np.asarray(PICK_ORDER(both, only_covered, ROBOT)), [0.0, 0.7])
+    fallback = PICK_ORDER(both, only_covered, ROBOT, jnp.asarray([True, False]))
+    assert float(fallback[0]) == pytest.approx(0.5)
