@@ -38,15 +38,16 @@ it is, and every view it then wants fails in turn.
 **Picks.** The robot picks the highest known brick within the arm's reach (`select.choose_brick`,
 the thesis' rule). With `EpisodeSpec.pick_uncovered` it also knows each seen brick's footprint and
 passes over bricks that a known brick rests on while any other is in reach, and the pick order
-values only those (`utility.covered_bricks`); off by default, as it picked fewer bricks in the
-thesis-sized runs (see `EpisodeSpec`). The pick succeeds when that brick is still present and truly
-within reach (a brick may have fallen since it was seen); otherwise, or with no known brick in
-reach, the view is a failure, recorded for the failure penalty. Bricks are *known* once seen in a
-frame (at least `min_brick_pixels` pixels of the segmentation: the thesis' AR tags), at the pose
-they were seen at, and forgotten when a pick of them fails. A picked brick's points leave the map
-with it (`EpisodeSpec.forget_picked`, in every method's map): the robot knows what it lifted and
-from where, while the camera's free-space test cannot see past most of a pile's upper layers (see
-`nbv.gpis_adapter.forget_box`). Bricks that fell are left to that test.
+values only those while some view reaches one (`utility.covered_bricks`); off by default, the
+thesis' rule (with `detours` and `close_in` it cut the falls of Table 4.2's thesis-sized runs from
+44 / 24 / 7 to 17 / 3 / 1 per five; see `EpisodeSpec`). The pick succeeds when that brick is still
+present and truly within reach (a brick may have fallen since it was seen); otherwise, or with no
+known brick in reach, the view is a failure, recorded for the failure penalty. Bricks are *known*
+once seen in a frame (at least `min_brick_pixels` pixels of the segmentation: the thesis' AR tags),
+at the pose they were seen at, and forgotten when a pick of them fails. A picked brick's points
+leave the map with it (`EpisodeSpec.forget_picked`, in every method's map): the robot knows what it
+lifted and from where, while the camera's free-space test cannot see past most of a pile's upper
+layers (see `nbv.gpis_adapter.forget_box`). Bricks that fell are left to that test.
 
 **Closer views.** From a candidate of the thesis' ring (`CandidateSpec.standoff`, 0.85 m) the
 arm reaches ``reach_max + arm_offset - standoff`` = 0.3 m inside the mapped contour, so the last
@@ -149,8 +150,10 @@ class EpisodeSpec(eqx.Module):
     too, and picks and values only bricks that no known brick rests on while any is in reach
     (`nbv.select.choose_brick`, `nbv.utility.covered_bricks`). In Table 4.2's case 1 at
     thesis size (5 runs, same piles and keys) it cut the falls from 44 to 29 but the bricks
-    picked from 95 to 56 %: the uncovered bricks of those piles' upper layers are mostly out
-    of reach from the pile's edge, and views that reach one are few. `detours` (static, metres;
+    picked from 95 to 56 % alone (before `pick_order` counted covered bricks where no view
+    reaches another): the uncovered bricks of those piles' upper layers are mostly out of
+    reach from the pile's edge. With `detours` and `close_in` (whose closer rings then reach
+    them) all 20 bricks in every run, falls 44 → 17, map 72 → 81 %. `detours` (static, metres;
     default ``()``: the direct path only): when obstacles the laser has seen block the direct
     path round the pile, the base tries that path bulged outwards by each of these distances,
     then the long way round (`drive`). `close_in` (static, metres; default ``()``: the ring at
