@@ -155,7 +155,7 @@ def bench_cycle(args):
     import numpy as np
 
     from nbv.candidates import CandidateSpec
-    from nbv.episode import EpisodeSpec, Stages, run_episodes
+    from nbv.episode import EpisodeSpec, Stages
     from nbv.grid import GroundGrid
     from scenes.bricks import GREEN
     from scenes.physics import init_state, settle
@@ -182,34 +182,7 @@ def bench_cycle(args):
     # with the batch: it runs on the first `peer_scenes` scenes and is compared per scene.
     for method, m in (("ours", n), ("frontier", min(n, args.peer_scenes))):
         sub = jax.tree.map(lambda a, m=m: a[:m], (sims, start))
-
-        def episode(cycles, method=method, sub=sub):
-            r = run_episodes(stages, *sub, method=method, cycles=cycles)
-            jax.block_until_ready(r.state)
-            return r
-
-        t0 = time.perf_counter()
-        episode(1)
-        first = time.perf_counter() - t0
-        reps = max(1, args.repeats // 2)
-        t_one = median_time(lambda: episode(1), reps)
-        t_none = median_time(lambda: episode(0), reps)
-        cycle = t_one - t_none
-        row = {
-            "name": f"cycle {method}",
-            "scenes": m,
-            "first_call_s": first,
-            "episode_1_cycle_s": t_one,
-            "initial_observation_s": t_none,
-            "cycle_s": cycle,
-            "cycle_per_scene_ms": 1e3 * cycle / m,
-        }
-        print(
-            f"{row['name']:24s} {m:>6d} scenes   one cycle {cycle:8.2f} s "
-            f"({row['cycle_per_scene_ms']:.1f} ms/scene)   (first call {first:.0f} s)",
-            flush=True,
-        )
-        rows.append(row)
+        rows.append(cycle_row(f"cycle {method}", stages, *sub, method, args.repeats))
     rows[0]["vs_frontier_baseline_per_scene"] = rows[1]["cycle_per_scene_ms"] / max(
         rows[0]["cycle_per_scene_ms"], 1e-9
     )
@@ -217,6 +190,40 @@ def bench_cycle(args):
     if args.options:
         rows += bench_options(model, spec, sims, start, args)
     return rows
+
+
+def cycle_row(name, stages, sims, start, method, repeats):
+    """Time of one cycle of `method`: an episode of one cycle minus one of none."""
+    import jax
+
+    from nbv.episode import run_episodes
+
+    def episode(cycles):
+        jax.block_until_ready(run_episodes(stages, sims, start, method=method, cycles=cycles).state)
+
+    t0 = time.perf_counter()
+    episode(1)
+    first = time.perf_counter() - t0
+    reps = max(1, repeats // 2)
+    t_one = median_time(lambda: episode(1), reps)
+    t_none = median_time(lambda: episode(0), reps)
+    m = int(start.shape[0])
+    cycle = t_one - t_none
+    row = {
+        "name": name,
+        "scenes": m,
+        "first_call_s": first,
+        "episode_1_cycle_s": t_one,
+        "initial_observation_s": t_none,
+        "cycle_s": cycle,
+        "cycle_per_scene_ms": 1e3 * cycle / m,
+    }
+    print(
+        f"{name:24s} {m:>6d} scenes   one cycle {cycle:8.2f} s "
+        f"({row['cycle_per_scene_ms']:.1f} ms/scene)   (first call {first:.0f} s)",
+        flush=True,
+    )
+    return row
 
 
 def bench_options(model, spec, sims, start, args):
@@ -227,36 +234,14 @@ def bench_options(model, spec, sims, start, args):
     """
     import dataclasses
 
-    import jax
-
-    from nbv.episode import Stages, run_episodes
+    from nbv.episode import Stages
 
     spec = dataclasses.replace(spec, detours=(0.5, 1.0), close_in=(0.65, 0.5))
     stages = Stages(model, spec)
-    n = start.shape[0]
-
-    def episode(cycles):
-        jax.block_until_ready(run_episodes(stages, sims, start, method="ours", cycles=cycles).state)
-
-    t0 = time.perf_counter()
-    episode(1)
-    first = time.perf_counter() - t0
-    reps = max(1, args.repeats // 2)
-    cycle = median_time(lambda: episode(1), reps) - median_time(lambda: episode(0), reps)
-    row = {
-        "name": "cycle ours, detours + close_in",
-        "scenes": int(n),
-        "first_call_s": first,
-        "cycle_s": cycle,
-        "cycle_per_scene_ms": 1e3 * cycle / n,
-    }
-    print(
-        f"{row['name']:24s} {n:>6d} scenes   one cycle {cycle:8.2f} s "
-        f"({row['cycle_per_scene_ms']:.1f} ms/scene)   (first call {first:.0f} s)",
-        flush=True,
-    )
+    name = "cycle ours, detours + close_in"
+    row = cycle_row(name, stages, sims, start, "ours", args.repeats)
     stage_row = stage_breakdown(stages, sims, start, args.repeats)
-    stage_row["name"] = "cycle stages (ours, detours + close_in)"
+    stage_row["name"] = f"stages of {name}"
     return [row, stage_row]
 
 
