@@ -193,7 +193,9 @@ class AgentState(eqx.Module):
     **Fields:** `sim` (the physics); `pose` (base ``(x, y, yaw)``); `belief` (known bricks);
     `failures` (failed views); `picked` `bool[n]` (bricks picked so far); `initial` `bool[n]`
     (the bricks of the pile at the start); `obstacles` `bool[H, W]` (what the base's laser
-    has seen on the grid, `nbv.laser.update_obstacles`; all False without a laser).
+    has seen on the grid, `nbv.laser.update_obstacles`; all False without a laser); `visited`
+    (the base positions it has looked from: the start and every pose a drive reached; the
+    frontier baseline's views avoid them, see `plan`; None: not kept).
     """
 
     sim: SimState
@@ -203,6 +205,7 @@ class AgentState(eqx.Module):
     picked: Bool[Array, " n"]
     initial: Bool[Array, " n"]
     obstacles: Bool[Array, "H W"]
+    visited: FailureMemory | None = None
 
 
 class Frame(eqx.Module):
@@ -275,7 +278,11 @@ def init_agent(
     obstacles = _scan(
         jnp.zeros(spec.grid.shape, bool), true_height(model, sim, spec.grid), pose, spec
     )
-    return AgentState(sim, pose, belief, failures, jnp.zeros(n, bool), present, obstacles)
+    # One entry per cycle and the start: the ring buffer forgets only past the budget.
+    visits = FailureMemory.empty(spec.cycles + 1)
+    visits = FailureMemory(visits.position.astype(pose.dtype), visits.valid, visits.count)
+    visited = visits.add(pose[:2], jnp.bool_(True))
+    return AgentState(sim, pose, belief, failures, jnp.zeros(n, bool), present, obstacles, visited)
 
 
 def _scan(obstacles, truth, pose, spec: EpisodeSpec):
@@ -350,7 +357,9 @@ def _ring_offer(cands: Candidates, belief: BrickBelief, robot: RobotSpec) -> Int
     return jnp.where(jnp.any(uncovered), 2, jnp.where(jnp.any(offers), 1, 0))
 
 
-def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_on: bool):
+def _scene_candidates(
+    view: MapView, state: AgentState, spec: EpisodeSpec, move_on: bool, unvisited: bool = False
+):
     # The laser's obstacles are known footprint at the scan height: candidates stand clear of
     # them, and the contour the base drives around encloses them.
     seen = state.obstacles
@@ -386,11 +395,23 @@ def _scene_candidates(view: MapView, state: AgentState, spec: EpisodeSpec, move_
         d = cands.pose[:, :2] - state.pose[None, :2]
         far = jnp.sum(d * d, -1) > spec.min_move**2
         valid = cands.valid & far
+        if unvisited and state.visited is not None:
+            fresh = valid & ~_near_visited(cands.pose[:, :2], state.visited, spec.min_move)
+            valid = jnp.where(jnp.any(fresh), fresh, valid)
         code = jnp.where(
             (cands.status == status.OK) & ~jnp.any(valid), status.NO_CANDIDATE, cands.status
         )
         cands = eqx.tree_at(lambda c: (c.valid, c.status), cands, (valid, code))
     return cands
+
+
+def _near_visited(
+    xy: Float[Array, "K 2"], visited: FailureMemory, radius: float | Array
+) -> Bool[Array, " K"]:
+    """Whether each position lies within `radius` of a visited one."""
+    d = xy[:, None, :] - visited.position[None, :, :]
+    near = jnp.sum(d * d, -1) <= jnp.asarray(radius) ** 2
+    return jnp.any(near & visited.valid[None, :], -1)
 
 
 def plan(
@@ -400,6 +421,7 @@ def plan(
     spec: EpisodeSpec,
     *,
     move_on: bool = False,
+    unvisited: bool = False,
 ) -> tuple[Selection, Candidates, Utility]:
     """Candidates around the mapped piles, their utility, and the NBV.
 
@@ -407,8 +429,15 @@ def plan(
     left out: a frontier NBV that keeps choosing the view it stands at sees its frontier gain
     unchanged and never moves on, whereas the frontier exploration of [73] goes to the next
     frontier once one is visited. Ours needs no such rule (its failure penalty moves it on).
+
+    With `unvisited` as well (the frontier baseline), so are the candidates within
+    `spec.min_move` of every view it has looked from (`AgentState.visited`) while any other
+    remains. A view's frontier score counts the edge of what the camera saw from there, which
+    its own visit does not clear: without this rule the baseline went back and forth between
+    two views for most of its 24 cycles (Table 4.2 at thesis size), where an exploration goes
+    on to frontiers it has not visited.
     """
-    cands = _scene_candidates(view, state, spec, move_on)
+    cands = _scene_candidates(view, state, spec, move_on, unvisited)
     util = utility(
         view,
         cands,
@@ -567,6 +596,8 @@ def drive(
     new = eqx.tree_at(
         lambda s_: (s_.pose, s_.obstacles, s_.failures), state, (pose, obstacles, failures)
     )
+    if state.visited is not None:
+        new = eqx.tree_at(lambda s_: s_.visited, new, state.visited.add(pose[:2], moved))
     return new, collided
 
 
@@ -609,7 +640,9 @@ def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickO
     obstacles = _scan(
         state.obstacles, true_height(model, result.state, spec.grid), state.pose, spec
     )
-    new = AgentState(result.state, state.pose, belief, failures, picked, state.initial, obstacles)
+    new = AgentState(
+        result.state, state.pose, belief, failures, picked, state.initial, obstacles, state.visited
+    )
     code = jnp.where(choice.valid & ~success, status.NO_REACHABLE_BRICK, choice.status)
     box = ObjectBox(
         object_positions(model, sim.qpos)[b],
@@ -704,7 +737,9 @@ class Stages:
             "observe": jax.vmap(lambda sim, pose, k: observe(m, sim, pose, k, s)),
             "see": jax.vmap(lambda b, sim, f: see_bricks(m, b, sim, f, s)),
             "plan": jax.vmap(lambda v, st, w: plan(v, st, w, s)),
-            "plan_moving": jax.vmap(lambda v, st, w: plan(v, st, w, s, move_on=True)),
+            "plan_frontier": jax.vmap(
+                lambda v, st, w: plan(v, st, w, s, move_on=True, unvisited=True)
+            ),
             "plan_random": jax.vmap(lambda k, v, st: plan_random(k, v, st, s)),
             "drive": jax.vmap(lambda st, sel, c, t: drive(st, sel, c, t, s)),
             "pick": jax.vmap(lambda st: pick_brick(m, st, s)),
@@ -924,7 +959,7 @@ def run_episodes(
             choice_key = both[:, 0]
             selection, cands = stages.plan_random(_place(both[:, 1], sharding), view, state)
         elif method == "frontier":
-            selection, cands, util = stages.plan_moving(view, state, weights)
+            selection, cands, util = stages.plan_frontier(view, state, weights)
         else:
             selection, cands, util = stages.plan(view, state, weights)
         if record:

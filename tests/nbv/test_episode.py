@@ -70,7 +70,17 @@ def test_baselines_run_on_the_same_stages(case, ours):
     stages, sims, start = case
     # One scene: the batch shape of the reference runs, whose compiled stages this reuses.
     sims, start = jax.tree.map(lambda a: a[1:2], sims), start[1:2]
-    frontier = records_to_numpy(run_episodes(stages, sims, start, method="frontier").records)
+    run = run_episodes(stages, sims, start, method="frontier")
+    frontier = records_to_numpy(run.records)
+    # The frontier baseline remembers where it looked from: the start, then each reached pose.
+    visited = run.state.visited
+    cycles = frontier["pose"].shape[0]
+    np.testing.assert_array_equal(np.asarray(visited.count), cycles + 1)
+    np.testing.assert_allclose(
+        np.asarray(visited.position)[0, : cycles + 1],
+        np.concatenate([start[:, :2], frontier["pose"][:, 0, :2]]),
+        atol=1e-12,
+    )
     rand = [
         records_to_numpy(
             run_episodes(stages, sims, start, method="random", key=jax.random.PRNGKey(7)).records
