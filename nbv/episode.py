@@ -8,9 +8,10 @@ observe again (the map update shows the removal), and measure (bricks picked, ma
 An episode is a fixed budget of cycles.
 
 **Methods** (section 4.2.3.2): ``"ours"`` (the dynamic GPIS map and the full utility),
-``"frontier"`` (an OctoMap and the discrete entropy-gradient frontier NBV) and ``"random"``
-(an OctoMap and a random valid candidate). All three share the scenes, candidates, pick rule
-and budget; they differ in the map and the view choice only.
+``"frontier"`` (an OctoMap and the discrete entropy-gradient frontier NBV, going on to views
+away from where it has looked from) and ``"random"`` (an OctoMap and a random valid candidate).
+All three share the scenes, candidates, pick rule and budget; they differ in the map and the
+view choice only.
 
 **Batching.** Every stage is a pure single-scene function (`observe`, `see_bricks`, `plan`,
 `drive`, `pick_brick`, `measure`), vmapped over a batch of scenes sharing one `SceneModel` and
