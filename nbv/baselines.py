@@ -5,15 +5,16 @@ Baseline (1) is "Octomap + [17] (dynamic) + [73] (discrete gradient frontier)": 
 (`pyoctomap`, leaf 0.03 m, the leaf size the thesis matched to its GPIS, section 4.3.2.1) integrates
 every depth frame by ray casting, so voxels of a removed brick are cleared by the rays that now pass
 through them (the dynamic updates of [17]); the NBV maximises the entropy gradient of the map over
-each candidate's view ([73]), among the views away from every place the base has looked from
-(`nbv.episode.plan` with `unvisited`: an exploration goes on to frontiers it has not visited, and a
-view's own visit does not clear the edge of what it saw). Baseline (2) keeps the map and draws the
-view at random among the valid candidates (RDM). Both read their map through a `MapView` and use the
-same candidates, pick rule, scenes and budgets as ours (`nbv.episode`), and forget a picked brick's
-voxels as ours forgets its points (`OctoMapMapper.forget_box`). Where ours lets a ray without a
-return clear the space over the known ground (`gpis_jax.dynamic`, `GPISMapSpec.fusion`), the OctoMap
-clears the rays whose range stays above the ground (`OctoMapMapper.clear_rays`); a ray that would
-have met the ground within range and returned nothing (a dropout) clears nothing there.
+each candidate's view ([73]), among the views away from every place the base has looked from or
+could not reach (`nbv.episode.plan` with `unvisited`: an exploration goes on to frontiers it has not
+visited and drops those it cannot reach, and a view's own visit does not clear the edge of what it
+saw). Baseline (2) keeps the map and draws the view at random among the valid candidates (RDM). Both
+read their map through a `MapView` and use the same candidates, pick rule, scenes and budgets as
+ours (`nbv.episode`), and forget a picked brick's voxels as ours forgets its points
+(`OctoMapMapper.forget_box`). Where ours lets a ray without a return clear the space over the known
+ground (`gpis_jax.dynamic`, `GPISMapSpec.fusion`), the OctoMap clears the rays whose range stays
+above the ground (`OctoMapMapper.clear_rays`); a ray that would have met the ground within range and
+returned nothing (a dropout) clears nothing there.
 
 **From voxels to a `MapView`.** Voxel columns (0.03 m) are grouped by the ground cell holding
 their centre. The height is the top of the highest occupied voxel (0 if none); a voxel column is

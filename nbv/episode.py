@@ -195,8 +195,9 @@ class AgentState(eqx.Module):
     `failures` (failed views); `picked` `bool[n]` (bricks picked so far); `initial` `bool[n]`
     (the bricks of the pile at the start); `obstacles` `bool[H, W]` (what the base's laser
     has seen on the grid, `nbv.laser.update_obstacles`; all False without a laser); `visited`
-    (the base positions it has looked from: the start and every pose a drive reached; the
-    frontier baseline's views avoid them, see `plan`; None: not kept).
+    (the base positions it has looked from: the start and every pose a drive reached, and the
+    views a drive could not reach; the frontier baseline's views avoid them, see `plan`; None:
+    not kept).
     """
 
     sim: SimState
@@ -279,8 +280,9 @@ def init_agent(
     obstacles = _scan(
         jnp.zeros(spec.grid.shape, bool), true_height(model, sim, spec.grid), pose, spec
     )
-    # One entry per cycle and the start: the ring buffer forgets only past the budget.
-    visits = FailureMemory.empty(spec.cycles + 1)
+    # The start, then up to two entries a cycle (where it stood, and a view it could not
+    # reach): the ring buffer forgets only past the budget.
+    visits = FailureMemory.empty(2 * spec.cycles + 1)
     visits = FailureMemory(visits.position.astype(pose.dtype), visits.valid, visits.count)
     visited = visits.add(pose[:2], jnp.bool_(True))
     return AgentState(sim, pose, belief, failures, jnp.zeros(n, bool), present, obstacles, visited)
@@ -432,11 +434,12 @@ def plan(
     frontier once one is visited. Ours needs no such rule (its failure penalty moves it on).
 
     With `unvisited` as well (the frontier baseline), so are the candidates within
-    `spec.min_move` of every view it has looked from (`AgentState.visited`) while any other
-    remains. A view's frontier score counts the edge of what the camera saw from there, which
-    its own visit does not clear: without this rule the baseline went back and forth between
-    two views for most of its 24 cycles (Table 4.2 at thesis size), where an exploration goes
-    on to frontiers it has not visited.
+    `spec.min_move` of every view it has looked from or could not reach
+    (`AgentState.visited`) while any other remains. A view's frontier score counts the edge of
+    what the camera saw from there, which its own visit does not clear: without this rule the
+    baseline went back and forth between two views for most of its 24 cycles (Table 4.2 at
+    thesis size), or drove at a view it could not reach, cycle after cycle, where an
+    exploration goes on to frontiers it has not visited and drops those it cannot reach.
     """
     cands = _scene_candidates(view, state, spec, move_on, unvisited)
     util = utility(
@@ -598,7 +601,10 @@ def drive(
         lambda s_: (s_.pose, s_.obstacles, s_.failures), state, (pose, obstacles, failures)
     )
     if state.visited is not None:
-        new = eqx.tree_at(lambda s_: s_.visited, new, state.visited.add(pose[:2], moved))
+        # A view the base could not reach counts as visited too: an exploration drops a
+        # frontier it cannot get to, rather than driving at it for the rest of the episode.
+        visited = state.visited.add(pose[:2], moved).add(target[:2], moved & stopped)
+        new = eqx.tree_at(lambda s_: s_.visited, new, visited)
     return new, collided
 
 

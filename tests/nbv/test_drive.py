@@ -51,7 +51,10 @@ def round_trip():
     start = jnp.array([-1.5, 0.01, 0.0])
     sel = Selection(jnp.int32(0), target, jnp.float32(1.0), jnp.bool_(True), jnp.int32(status.OK))
     failures = FailureMemory.empty(SPEC.failure_capacity)
-    state = AgentState(None, start, None, failures, None, None, jnp.zeros(GRID.shape, bool))
+    visited = FailureMemory.empty(3).add(start[:2], jnp.bool_(True))
+    state = AgentState(
+        None, start, None, failures, None, None, jnp.zeros(GRID.shape, bool), visited
+    )
     return state, sel, cands
 
 
@@ -76,6 +79,14 @@ def test_laser_stops_the_base_short_of_an_unseen_block(jit):
     # The view it could not reach is remembered as failed (and only with the laser's stop).
     assert int(moved.failures.count) == 1 and int(blind.failures.count) == 0
     np.testing.assert_allclose(np.asarray(moved.failures.position[0]), np.asarray(sel.pose[:2]))
+    # Where it stopped and the view it could not reach count as visited (the frontier
+    # baseline goes on from both); the blind base reached its view.
+    assert int(moved.visited.count) == 3 and int(blind.visited.count) == 2
+    np.testing.assert_allclose(np.asarray(moved.visited.position[1]), pose[:2], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(moved.visited.position[2]), np.asarray(sel.pose[:2]))
+    np.testing.assert_allclose(
+        np.asarray(blind.visited.position[1]), np.asarray(sel.pose[:2]), atol=1e-6
+    )
 
 
 @pytest.mark.parametrize("jit", [False, True])
