@@ -25,7 +25,7 @@ def half_known_block() -> MapView:
     inside = (np.abs(xy[..., 0]) < 0.5) & (np.abs(xy[..., 1]) < 0.5)
     height = jnp.asarray(np.where(inside, 0.4, 0.0))
     variance = jnp.asarray(np.where(xy[..., 0] < 0.0, 0.05, 0.9))
-    return MapView(GRID, height, variance, jnp.zeros(GRID.shape))
+    return MapView.from_arrays(GRID, height, variance)  # the frontier: the variance's gradient
 
 
 def state_with(visited: np.ndarray) -> AgentState:
@@ -55,7 +55,7 @@ def test_the_frontier_baseline_goes_on_to_a_view_it_has_not_looked_from(jit):
     view = half_known_block()
     go = eqx.filter_jit(plan) if jit else plan
     first, cands, _ = go(view, state_with(np.zeros((0, 2))), FRONTIER_ONLY, SPEC, move_on=True)
-    assert bool(first.valid)
+    assert bool(first.valid) and float(first.utility) > 0.0  # chosen for its frontier
     been = np.asarray(first.pose[:2])[None]
     # Without the rule it would choose the same view again.
     again, _, _ = go(view, state_with(been), FRONTIER_ONLY, SPEC, move_on=True)
