@@ -272,19 +272,14 @@ def init_agent(
     present = ~sim.removed & jnp.asarray(np.asarray(model.free))
     # Nothing known yet, in the structure `see_bricks` returns (footprints or not).
     belief = jax.tree.map(jnp.zeros_like, _known_bricks(model, sim, jnp.zeros(n, bool), spec))
-    failures = FailureMemory.empty(spec.failure_capacity)
-    failures = FailureMemory(
-        failures.position.astype(sim.qpos.dtype), failures.valid, failures.count
-    )
+    failures = FailureMemory.empty(spec.failure_capacity, sim.qpos.dtype)
     pose = jnp.asarray(pose, sim.qpos.dtype)
     obstacles = _scan(
         jnp.zeros(spec.grid.shape, bool), true_height(model, sim, spec.grid), pose, spec
     )
     # The start, then up to two entries a cycle (where it stood, and a view it could not
     # reach): the ring buffer forgets only past the budget.
-    visits = FailureMemory.empty(2 * spec.cycles + 1)
-    visits = FailureMemory(visits.position.astype(pose.dtype), visits.valid, visits.count)
-    visited = visits.add(pose[:2], jnp.bool_(True))
+    visited = FailureMemory.empty(2 * spec.cycles + 1, pose.dtype).add(pose[:2], jnp.bool_(True))
     return AgentState(sim, pose, belief, failures, jnp.zeros(n, bool), present, obstacles, visited)
 
 

@@ -275,15 +275,19 @@ def covered_bricks(
 
 
 class FailureMemory(eqx.Module):
-    """Base positions where a pick failed, a fixed-capacity ring buffer."""
+    """Base positions, a fixed-capacity ring buffer: where a pick failed (the failure penalty),
+    and in `nbv.episode.AgentState.visited` where the base has looked from."""
 
     position: Float[Array, "F 2"]
     valid: Bool[Array, " F"]
     count: Array
 
     @classmethod
-    def empty(cls, capacity: int = 8) -> FailureMemory:
-        return cls(jnp.zeros((capacity, 2)), jnp.zeros(capacity, bool), jnp.zeros((), jnp.int32))
+    def empty(cls, capacity: int = 8, dtype=None) -> FailureMemory:
+        """No entries; positions of `dtype` (the default float dtype if None)."""
+        return cls(
+            jnp.zeros((capacity, 2), dtype), jnp.zeros(capacity, bool), jnp.zeros((), jnp.int32)
+        )
 
     def add(self, xy: Float[Array, "2"], failed: Bool[Array, ""]) -> FailureMemory:
         """Record `xy` if `failed` (overwriting the oldest entry when full)."""
