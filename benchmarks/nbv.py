@@ -11,7 +11,9 @@
    start poses; `nbv.episode.run_episodes` with one cycle minus with none (the initial
    observation) is the time of one cycle (plan, drive, observe, GPIS update, pick with MJX
    re-settling, observe, GPIS update, map view, metrics), for ours and, as the peer, for the
-   OctoMap frontier baseline (per-scene pyoctomap on the host).
+   OctoMap frontier baseline (per-scene pyoctomap on the host), both with the loop's default
+   options (uncovered picks, detours, closer rings); `--thesis-loop` also times ours' cycle
+   without them (`nbv.episode.thesis_loop`).
 
 Times are medians of `--repeats` runs after a warm-up, with `block_until_ready`.
 
@@ -41,9 +43,10 @@ def parse_args(argv=None):
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-cycle", action="store_true", help="skip the cycle benchmark")
     parser.add_argument(
-        "--options",
+        "--thesis-loop",
         action="store_true",
-        help="also time ours' cycle with detours (0.5, 1.0) and close_in (0.65, 0.5)",
+        help="also time ours' cycle with the thesis' loop (no uncovered picks, detours or "
+        "closer rings)",
     )
     parser.add_argument("--float64", action="store_true")
     parser.add_argument("--json", type=Path, default=None)
@@ -187,8 +190,8 @@ def bench_cycle(args):
         rows[0]["cycle_per_scene_ms"], 1e-9
     )
     rows.append(stage_breakdown(stages, sims, start, args.repeats))
-    if args.options:
-        rows += bench_options(model, spec, sims, start, args)
+    if args.thesis_loop:
+        rows += bench_thesis_loop(model, spec, sims, start, args)
     return rows
 
 
@@ -226,19 +229,16 @@ def cycle_row(name, stages, sims, start, method, repeats):
     return row
 
 
-def bench_options(model, spec, sims, start, args):
-    """Ours' cycle and stages with the base's detours and the closer rings switched on.
+def bench_thesis_loop(model, spec, sims, start, args):
+    """Ours' cycle and stages with the thesis' loop: the three options switched off.
 
-    The closer rings are built every cycle and chosen by a `where` (one shape for the batch), so
-    their cost is paid whether or not a scene needs them.
+    With them the closer rings are built every cycle and chosen by a `where` (one shape for the
+    batch), so their cost is paid whether or not a scene needs them; this row says how much.
     """
-    import dataclasses
+    from nbv.episode import Stages, thesis_loop
 
-    from nbv.episode import Stages
-
-    spec = dataclasses.replace(spec, detours=(0.5, 1.0), close_in=(0.65, 0.5))
-    stages = Stages(model, spec)
-    name = "cycle ours, detours + close_in"
+    stages = Stages(model, thesis_loop(spec))
+    name = "cycle ours, thesis' loop"
     row = cycle_row(name, stages, sims, start, "ours", args.repeats)
     stage_row = stage_breakdown(stages, sims, start, args.repeats)
     stage_row["name"] = f"stages of {name}"

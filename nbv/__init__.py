@@ -17,7 +17,8 @@
   `gpis_map_view`, `forget_box`: a picked object's points out of the map) and the OctoMap
   baseline (`OctoMapMapper`, `FRONTIER_ONLY`);
 - the loop: `EpisodeSpec`, `Stages`, `run_episodes` (methods ``"ours"``, ``"frontier"``,
-  ``"random"``), `CycleRecord`, `EpisodeResult`;
+  ``"random"``), `CycleRecord`, `EpisodeResult`; `thesis_loop` (a spec without the three loop
+  options the thesis did not have: uncovered picks, detours, closer rings);
 - learned weights: `Decision`, `surrogate`, `fit` (`TRAINABLE`: the weights it fits by default
   in `paper_figs`).
 """
@@ -39,6 +40,7 @@ from nbv.episode import (
     EpisodeSpec,
     Stages,
     run_episodes,
+    thesis_loop,
 )
 from nbv.gpis_adapter import (
     GPISMapSpec,
@@ -145,6 +147,7 @@ __all__ = [
     "select_random",
     "status",
     "surrogate",
+    "thesis_loop",
     "travel_score",
     "update_gpis_map",
     "utility",

@@ -30,18 +30,19 @@ last is the target) overlaps the *true* pile footprint (the map may be wrong); c
 counted. The base's planar laser (`EpisodeSpec.laser`, `nbv.laser`) scans at every path sample:
 what it has seen joins the footprint the candidates are made from, and the base stops before a
 step onto a seen obstacle (the navigation of a real base). Without it (``laser=None``) the base
-drives on through whatever the map has not seen. With `EpisodeSpec.detours` the base looks
-before it sets off and, when a seen obstacle blocks that path, takes the first open one of the
-path bulged outwards and the long way round; without them (the default, with which the
-thesis-sized results were run) a base whose every path starts into a seen obstacle stays where
-it is, and every view it then wants fails in turn.
+drives on through whatever the map has not seen. With `EpisodeSpec.detours` (by default 0.5
+and 1.0 m) the base looks before it sets off and, when a seen obstacle blocks that path, takes
+the first open one of the path bulged outwards and the long way round; without them
+(``detours=()``, the thesis' loop) a base whose every path starts into a seen obstacle stays
+where it is, and every view it then wants fails in turn.
 
 **Picks.** The robot picks the highest known brick within the arm's reach (`select.choose_brick`,
-the thesis' rule). With `EpisodeSpec.pick_uncovered` it also knows each seen brick's footprint and
-passes over bricks that a known brick rests on while any other is in reach, and the pick order
-values only those while some view reaches one (`utility.covered_bricks`); off by default, the
-thesis' rule (with `detours` and `close_in` it cut the falls of Table 4.2's thesis-sized runs from
-44 / 24 / 7 to 17 / 3 / 1 per five; see `EpisodeSpec`). The pick succeeds when that brick is still
+the thesis' rule) that no known brick rests on while any such is in reach: it knows each seen
+brick's footprint (`EpisodeSpec.pick_uncovered`, on by default), and the pick order values only
+those bricks while some view reaches one (`utility.covered_bricks`). With ``pick_uncovered=False``
+it picks as the thesis did, the highest brick in reach (with `detours` and `close_in`, passing
+over covered bricks cut the falls of Table 4.2's thesis-sized runs from 44 / 24 / 7 to
+17 / 3 / 1 per five; see `EpisodeSpec`). The pick succeeds when that brick is still
 present and truly within reach (a brick may have fallen since it was seen); otherwise, or with no
 known brick in reach, the view is a failure, recorded for the failure penalty. Bricks are *known*
 once seen in a frame (at least `min_brick_pixels` pixels of the segmentation: the thesis' AR tags),
@@ -52,16 +53,23 @@ layers (see `nbv.gpis_adapter.forget_box`). Bricks that fell are left to that te
 
 **Closer views.** From a candidate of the thesis' ring (`CandidateSpec.standoff`, 0.85 m) the
 arm reaches ``reach_max + arm_offset - standoff`` = 0.3 m inside the mapped contour, so the last
-bricks of a wide pile can lie beyond every view. With `EpisodeSpec.close_in` the candidates are
-then, and only then (known bricks remain, no valid candidate has one in reach), rebuilt at the
-first of those stand-offs at which one has; otherwise the robot fails one pick after another
-until a change of the map moves a candidate within reach. With `pick_uncovered` as well, a
-closer ring also replaces one whose views reach only covered bricks when it reaches an uncovered
-one. Off by default, as with `detours`.
+bricks of a wide pile can lie beyond every view. With `EpisodeSpec.close_in` (by default 0.65 and
+0.5 m) the candidates are then, and only then (known bricks remain, no valid candidate has one in
+reach), rebuilt at the first of those stand-offs at which one has; with ``close_in=()`` (the
+thesis' ring alone) the robot fails one pick after another until a change of the map moves a
+candidate within reach. With `pick_uncovered` as well, a closer ring also replaces one whose
+views reach only covered bricks when it reaches an uncovered one.
+
+**The thesis' loop** is ``EpisodeSpec(..., pick_uncovered=False, detours=(), close_in=())``
+(`thesis_loop(spec)`). The three options are on by default: in Table 4.2 at thesis size ours
+then picked every brick of all 15 runs (95 / 100 / 98 % with the thesis' loop), dropped 21
+bricks against 75 and mapped 5-9 points more (`paper_figs/full_results/README.md`, "All three
+options").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -125,6 +133,7 @@ __all__ = [
     "plan",
     "run_episodes",
     "see_bricks",
+    "thesis_loop",
     "true_height",
 ]
 
@@ -146,8 +155,8 @@ class EpisodeSpec(eqx.Module):
     has seen join the mapped footprint that candidates and paths keep clear of;
     `forget_picked` (static: a picked brick's points leave the map with it, every method's map,
     `nbv.gpis_adapter.forget_box`; False: only the camera's free-space test removes them) and
-    `forget_margin` (m, the box's inflation); `pick_uncovered` (static; default False, the
-    thesis' rule: the highest brick in reach): the robot knows each seen brick's footprint
+    `forget_margin` (m, the box's inflation); `pick_uncovered` (static; default True; False:
+    the thesis' rule, the highest brick in reach): the robot knows each seen brick's footprint
     too, and picks and values only bricks that no known brick rests on while any is in reach
     (`nbv.select.choose_brick`, `nbv.utility.covered_bricks`). In Table 4.2's case 1 at
     thesis size (5 runs, same piles and keys) it cut the falls from 44 to 29 but the bricks
@@ -155,13 +164,14 @@ class EpisodeSpec(eqx.Module):
     reaches another): the uncovered bricks of those piles' upper layers are mostly out of
     reach from the pile's edge. With `detours` and `close_in` (whose closer rings then reach
     them) all 20 bricks in every run, falls 44 → 17, map 72 → 81 %. `detours` (static, metres;
-    default ``()``: the direct path only): when obstacles the laser has seen block the direct
-    path round the pile, the base tries that path bulged outwards by each of these distances,
-    then the long way round (`drive`). `close_in` (static, metres; default ``()``: the ring at
-    `candidates.standoff` only): when known bricks remain but no valid candidate has one in
-    the arm's reach, the candidates are rebuilt at the first of these stand-offs at which one
-    has (`_scene_candidates`); with `pick_uncovered`, also when the ring's views reach only
-    covered bricks and a closer ring reaches an uncovered one.
+    default ``(0.5, 1.0)``; ``()``: the direct path only): when obstacles the laser has seen
+    block the direct path round the pile, the base tries that path bulged outwards by each of
+    these distances, then the long way round (`drive`). `close_in` (static, metres; default
+    ``(0.65, 0.5)``; ``()``: the ring at `candidates.standoff` only): when known bricks remain
+    but no valid candidate has one in the arm's reach, the candidates are rebuilt at the first
+    of these stand-offs at which one has (`_scene_candidates`); with `pick_uncovered`, also
+    when the ring's views reach only covered bricks and a closer ring reaches an uncovered one.
+    `thesis_loop(spec)` switches the three off: the thesis' loop.
     """
 
     grid: GroundGrid
@@ -183,9 +193,16 @@ class EpisodeSpec(eqx.Module):
     laser: LaserSpec | None = LaserSpec()
     forget_picked: bool = eqx.field(static=True, default=True)
     forget_margin: float | Array = 0.03
-    pick_uncovered: bool = eqx.field(static=True, default=False)
-    detours: tuple[float, ...] = eqx.field(static=True, default=())
-    close_in: tuple[float, ...] = eqx.field(static=True, default=())
+    pick_uncovered: bool = eqx.field(static=True, default=True)
+    detours: tuple[float, ...] = eqx.field(static=True, default=(0.5, 1.0))
+    close_in: tuple[float, ...] = eqx.field(static=True, default=(0.65, 0.5))
+
+
+def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:
+    """`spec` with the loop options the thesis did not have switched off: the highest brick in
+    reach is picked, covered or not (`pick_uncovered=False`), the base takes the direct path
+    only (`detours=()`), and the candidates stay on the thesis' ring (`close_in=()`)."""
+    return dataclasses.replace(spec, pick_uncovered=False, detours=(), close_in=())
 
 
 class AgentState(eqx.Module):

@@ -89,10 +89,9 @@ def case_model(k: int, quick: bool):
     return _MODELS[key]
 
 
-def episode_spec(
-    quick: bool, detours: tuple[float, ...] = (), close_in: tuple[float, ...] = ()
-) -> EpisodeSpec:
-    """The episode options of the experiments (`detours`, `close_in`: `EpisodeSpec`'s)."""
+def episode_spec(quick: bool) -> EpisodeSpec:
+    """The episode options of the experiments (the loop's own: `EpisodeSpec`'s defaults, with
+    uncovered picks, detours and the closer rings)."""
     s = SETTINGS[quick]
     return EpisodeSpec(
         grid=GroundGrid.around([0.0, 0.0], s["half"], 0.1),
@@ -107,8 +106,6 @@ def episode_spec(
         cycles=s["cycles"],
         pick_steps=s["pick_steps"],
         noise=D435,
-        detours=tuple(detours),
-        close_in=tuple(close_in),
     )
 
 
@@ -116,13 +113,11 @@ _STAGES: dict = {}
 _SETTLE: dict = {}
 
 
-def stages_for(
-    model, quick: bool, detours: tuple[float, ...] = (), close_in: tuple[float, ...] = ()
-) -> Stages:
-    """The compiled stages of a model (one set per model and options)."""
-    key = (id(model), quick, tuple(detours), tuple(close_in))
+def stages_for(model, quick: bool) -> Stages:
+    """The compiled stages of a model (one set per model and setting)."""
+    key = (id(model), quick)
     if key not in _STAGES:
-        _STAGES[key] = Stages(model, episode_spec(quick, detours, close_in))
+        _STAGES[key] = Stages(model, episode_spec(quick))
     return _STAGES[key]
 
 
@@ -205,15 +200,12 @@ def run_slots(
     weights: Sequence[UtilityWeights] | None = None,
     record: bool = False,
     cycles: int | None = None,
-    detours: tuple[float, ...] = (),
-    close_in: tuple[float, ...] = (),
 ) -> dict:
     """Per-cycle records (numpy ``[T, slots]``) of `method` on the slots (cached as `name`).
 
     `weights` are per slot (default: all 1). With ``record=True`` the NBV decisions come back
-    too (``"decisions"``, leading axes ``[T, slots]``). `detours`, `close_in`: `EpisodeSpec`'s. In
-    quick mode the slots run in batches of `QUICK_BATCH` (the last one padded; padding slots
-    are dropped).
+    too (``"decisions"``, leading axes ``[T, slots]``). In quick mode the slots run in batches
+    of `QUICK_BATCH` (the last one padded; padding slots are dropped).
     """
     slots = list(slots)
     weights = list(weights) if weights is not None else [UtilityWeights()] * len(slots)
@@ -231,22 +223,18 @@ def run_slots(
                 quick,
                 record,
                 cycles,
-                detours,
-                close_in,
             )
         )
     return _concat(parts)
 
 
-def _run_batch(
-    out, name, slots, weights, method, quick, record, cycles, detours=(), close_in=()
-) -> dict:
+def _run_batch(out, name, slots, weights, method, quick, record, cycles) -> dict:
     real = len(slots)
     padded = pad_slots(list(slots), quick)
 
     def compute():
         model, _, _ = case_model(padded[0][0], quick)
-        stages = stages_for(model, quick, detours, close_in)
+        stages = stages_for(model, quick)
         sims = slot_piles(out, padded, quick)
         start = jnp.asarray(np.stack([start_pose(k, r, quick) for k, r in padded]), sims.qpos.dtype)
         w = list(weights) + [weights[-1]] * (len(padded) - real)

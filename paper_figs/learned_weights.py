@@ -8,8 +8,12 @@ travel and the failure penalty stay hand-set. Training decisions are every NBV d
 in Table 4.2's runs (the hand-set weights); case 3's decisions are held back for early stopping
 (the step with the best validation objective is kept, the hand-set weights if none beats them);
 the fitted weights then run on held-out scenes (new drops) beside the hand-set ones, same
-scenes, same budget, both with the base's detours round seen obstacles (`DETOURS`) and the
-closer ring of candidates when the regular one offers no brick in reach (`CLOSE_IN`).
+scenes, same budget, same loop (`EpisodeSpec`'s defaults: uncovered picks, the base's detours
+round seen obstacles, the closer rings of candidates when the regular one offers no brick in
+reach; at thesis size, without the detours one held-out run's base stood trapped by a seen
+obstacle for 22 cycles, and without the closer rings two runs of case 2 ran out of cycles with
+the last bricks of a wide pile beyond the arm from every view, which says nothing about the
+weights).
 """
 
 from __future__ import annotations
@@ -37,13 +41,6 @@ from paper_figs._nbv_runs import (  # noqa: E402
 from paper_figs.registry import Row  # noqa: E402
 
 TITLE = "Learned utility weights vs hand-set ones on held-out scenes"
-# Both weightings run on the held-out scenes with the base's detours round seen obstacles: at
-# thesis size, without them, one held-out run's base stood trapped by a seen obstacle for 22
-# cycles (every view past it failed in turn), which says nothing about the weights.
-DETOURS = (0.5, 1.0)
-# And with the closer rings: at thesis size, without them, two held-out runs of case 2 ran out of
-# cycles with the last bricks of a wide pile beyond the arm from every view of the 0.85 m ring.
-CLOSE_IN = (0.65, 0.5)
 
 
 def _flatten(decisions):
@@ -103,13 +100,11 @@ def run(quick: bool, out: Path) -> list[Row]:
         tag = "_".join(f"{w:.3f}" for w in fitted["weights"])
         r = run_slots(
             out,
-            f"heldout{g}_{tag}_detours_close",
+            f"heldout{g}_{tag}_detours_close",  # the name (and so the keys) of the first such runs
             slots + slots,
             "ours",
             quick,
             weights=per_slot,
-            detours=DETOURS,
-            close_in=CLOSE_IN,
         )
         hand_b += list(r["bricks_percent"][-1, :n])
         learn_b += list(r["bricks_percent"][-1, n:])

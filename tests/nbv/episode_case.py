@@ -46,7 +46,6 @@ def build_case():
         gpis=GPISMapSpec(max_points=2048, max_clusters=192, cluster_points=8, height=0.6),
         cycles=2,
         pick_steps=40,
-        pick_uncovered=True,  # the cover test's path through the loop (no brick is covered)
     )
     q = model.qpos0()
     sims = jax.vmap(lambda qpos: init_state(model, qpos))(jnp.broadcast_to(q, (SCENES, *q.shape)))

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from nbv import status
-from nbv.episode import AgentState, EpisodeSpec, plan
+from nbv.episode import AgentState, EpisodeSpec, plan, thesis_loop
 from nbv.grid import GroundGrid, cell_centres
 from nbv.mapview import MapView
 from nbv.robot import arm_base
 from nbv.utility import BrickBelief, FailureMemory, UtilityWeights
 
 GRID = GroundGrid.around([0.0, 0.0], 3.0, 0.1)
-SPEC = EpisodeSpec(grid=GRID, laser=None)
+SPEC = thesis_loop(EpisodeSpec(grid=GRID, laser=None))  # the regular ring; each test adds its own
 
 
 def wide_block(brick_xy) -> tuple[MapView, AgentState]:

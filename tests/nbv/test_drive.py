@@ -11,14 +11,14 @@ import pytest
 
 from nbv import status
 from nbv.candidates import Candidates
-from nbv.episode import AgentState, EpisodeSpec, drive
+from nbv.episode import AgentState, EpisodeSpec, drive, thesis_loop
 from nbv.grid import GroundGrid, cell_centres
 from nbv.metrics import base_collides, base_overlap
 from nbv.select import Selection
 from nbv.utility import FailureMemory
 
 GRID = GroundGrid.around([0.0, 0.0], 3.0, 0.1)
-SPEC = EpisodeSpec(grid=GRID)
+SPEC = thesis_loop(EpisodeSpec(grid=GRID))  # the direct path only; detours by default
 
 
 def hidden_block() -> np.ndarray:
@@ -144,7 +144,8 @@ def test_detours_take_the_open_way_round_a_seen_wall(jit):
     direct, _ = go(seen, sel, cands, truth, SPEC)
     assert np.hypot(*(np.asarray(direct.pose[:2]) - np.asarray(sel.pose[:2]))) > 0.5
     assert int(direct.failures.count) == 1  # stopped at the wall: the view failed
-    spec = dataclasses.replace(SPEC, detours=(0.5, 1.0))
+    spec = EpisodeSpec(grid=GRID)  # the default: detours of 0.5 and 1.0 m
+    assert spec.detours == (0.5, 1.0)
     moved, hit = go(seen, sel, cands, truth, spec)
     assert not bool(hit) and int(moved.failures.count) == 0
     np.testing.assert_allclose(np.asarray(moved.pose), np.asarray(sel.pose), atol=1e-5)

@@ -15,12 +15,21 @@ import numpy as np
 import pytest
 
 from nbv import status
-from nbv.episode import run_episodes
+from nbv.episode import EpisodeSpec, run_episodes, thesis_loop
+from nbv.grid import GroundGrid
 
 sys.path.insert(0, str(Path(__file__).parent))
 from episode_case import SCENES, build_case, records_to_numpy  # noqa: E402
 
 HERE = Path(__file__).parent
+
+
+def test_the_loop_options_are_on_by_default_and_thesis_loop_switches_them_off():
+    spec = EpisodeSpec(grid=GroundGrid.around([0.0, 0.0], 1.0, 0.1), cycles=3)
+    assert spec.pick_uncovered and spec.detours == (0.5, 1.0) and spec.close_in == (0.65, 0.5)
+    thesis = thesis_loop(spec)
+    assert not thesis.pick_uncovered and thesis.detours == () and thesis.close_in == ()
+    assert thesis.cycles == 3 and thesis.grid is spec.grid  # the rest is kept
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +120,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 sys.path.insert(0, {here!r})
 from episode_case import build_case, records_to_numpy
-from nbv.episode import run_episodes
+from nbv.episode import EpisodeSpec, run_episodes, thesis_loop
+from nbv.grid import GroundGrid
 assert len(jax.devices()) == 4, jax.devices()
 import re
 stages, sims, start = build_case()
