@@ -270,7 +270,7 @@ def stage_breakdown(stages, sims, start, repeats):
         "observe (render)": lambda: stages.observe(state.sim, state.pose, keys),
         "see bricks": lambda: stages.see(state.belief, state.sim, frames),
         "GPIS update (fusion)": lambda: stages.update_map(maps, frames),
-        "pick (MJX re-settle x2)": lambda: stages.pick(state, view),
+        "pick (MJX re-settle x2)": lambda: stages.pick(state),
         "map view (GPIS queries)": lambda: stages.map_view(maps),
     }
     row = {"name": "cycle stages (ours)", "scenes": int(n)}

@@ -8,8 +8,7 @@
   (`information_gain`, `frontier_gain`, `manipulability`, `pick_order`, `travel_score`,
   `failure_penalty`), combined by product or weighted sum;
 - selection: `select_nbv`, `select_random`, `choose_brick` (the highest reachable brick that no
-  known brick rests on: `covered_bricks`; optionally one whose footprint the map has observed:
-  `observed_bricks`); status codes in `nbv.status`;
+  known brick rests on: `covered_bricks`); status codes in `nbv.status`;
 - metrics: `nbv.metrics` (bricks %, map coverage %, falls, collisions); ground truth:
   `box_top_heights`;
 - the robot: `RobotSpec`, `camera_pose`; its base's planar laser scanner: `LaserSpec`,
@@ -80,7 +79,6 @@ from nbv.utility import (
     frontier_gain,
     information_gain,
     manipulability,
-    observed_bricks,
     pick_order,
     travel_score,
     utility,
@@ -141,7 +139,6 @@ __all__ = [
     "information_gain",
     "intrinsics",
     "manipulability",
-    "observed_bricks",
     "pick_order",
     "pile_candidates",
     "run_episodes",

@@ -104,7 +104,6 @@ from nbv.utility import (
     UtilityWeights,
     brick_reachable,
     covered_bricks,
-    observed_bricks,
     utility,
 )
 from scenes import quat_to_matrix
@@ -172,11 +171,7 @@ class EpisodeSpec(eqx.Module):
     but no valid candidate has one in the arm's reach, the candidates are rebuilt at the first
     of these stand-offs at which one has (`_scene_candidates`); with `pick_uncovered`, also
     when the ring's views reach only covered bricks and a closer ring reaches an uncovered one.
-    `thesis_loop(spec)` switches the three off: the thesis' loop. `pick_observed` (static;
-    default None: off): a normalised map variance; among the uncovered bricks in reach the pick
-    prefers the highest one whose footprint the map, as of the cycle's planning view, has
-    observed to at most this variance (`nbv.utility.observed_bricks`): a brick that an unseen
-    brick rests on keeps unobserved cells under it.
+    `thesis_loop(spec)` switches the three off: the thesis' loop.
     """
 
     grid: GroundGrid
@@ -201,7 +196,6 @@ class EpisodeSpec(eqx.Module):
     pick_uncovered: bool = eqx.field(static=True, default=True)
     detours: tuple[float, ...] = eqx.field(static=True, default=(0.5, 1.0))
     close_in: tuple[float, ...] = eqx.field(static=True, default=(0.65, 0.5))
-    pick_observed: float | None = eqx.field(static=True, default=None)
 
 
 def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:
@@ -645,20 +639,11 @@ class PickOutcome(NamedTuple):
     box: ObjectBox  # the picked brick where it was grasped (meaningless unless `success`)
 
 
-def pick_brick(
-    model: SceneModel, state: AgentState, spec: EpisodeSpec, view: MapView | None = None
-) -> PickOutcome:
-    """Pick the highest known reachable brick, re-settle the pile and count the falls.
-
-    `view`: the map as the cycle planned with it; with `spec.pick_observed` the pick prefers
-    bricks whose footprint it has observed (`choose_brick`'s `observed`). None: no preference.
-    """
+def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickOutcome:
+    """Pick the highest known reachable brick, re-settle the pile and count the falls."""
     robot = spec.robot
     sim = state.sim
-    observed = None
-    if spec.pick_observed is not None and view is not None:
-        observed = observed_bricks(view, state.belief, max_variance=spec.pick_observed)
-    choice = choose_brick(state.pose, state.belief, robot, observed=observed)
+    choice = choose_brick(state.pose, state.belief, robot)
     b = jnp.maximum(choice.index, 0)
     present = ~sim.removed & jnp.asarray(np.asarray(model.free))
     truth = BrickBelief(object_positions(model, sim.qpos), present)
@@ -776,7 +761,7 @@ class Stages:
             ),
             "plan_random": jax.vmap(lambda k, v, st: plan_random(k, v, st, s)),
             "drive": jax.vmap(lambda st, sel, c, t: drive(st, sel, c, t, s)),
-            "pick": jax.vmap(lambda st, v: pick_brick(m, st, s, v)),
+            "pick": jax.vmap(lambda st: pick_brick(m, st, s)),
             "measure": jax.vmap(lambda st, v, t: measure(st, v, t, s)),
             "accumulate": jax.vmap(accumulate_coverage),
             "update_map": jax.vmap(
@@ -998,12 +983,11 @@ def run_episodes(
             selection, cands, util = stages.plan(view, state, weights)
         if record:
             decisions.append(stages.decision(view, cands, state, truth))
-        planned = view  # the map the cycle planned with (the pick's `observed` test)
         state, collided = stages.drive(state, selection, cands, truth)
         frames, sensor_key = look(state, sensor_key)
         maps, _ = update(maps, frames)
         state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))
-        outcome = stages.pick(state, planned)
+        outcome = stages.pick(state)
         state = outcome.state
         maps = forget(maps, outcome)
         frames, sensor_key = look(state, sensor_key)

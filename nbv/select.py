@@ -88,18 +88,10 @@ def select_random(key: Array, candidates: Candidates, current: Float[Array, "3"]
     return _selection(index, candidates, current, jnp.zeros(()), any_valid, code)
 
 
-def choose_brick(
-    pose: Float[Array, "3"],
-    bricks: BrickBelief,
-    robot: RobotSpec,
-    *,
-    observed: Bool[Array, " B"] | None = None,
-) -> BrickChoice:
+def choose_brick(pose: Float[Array, "3"], bricks: BrickBelief, robot: RobotSpec) -> BrickChoice:
     """The highest known brick within reach of base `pose` (the pick-order rule of Fig. 4.3c)
     that no known brick rests on; the highest covered one only if every brick in reach is
-    covered (`nbv.utility.covered_bricks`; without footprints in `bricks`, none is). With
-    `observed` (`bool[B]`, e.g. `nbv.utility.observed_bricks`), the highest uncovered brick in
-    reach that is also observed comes first, then the highest uncovered one.
+    covered (`nbv.utility.covered_bricks`; without footprints in `bricks`, none is).
 
     Among the bricks one view reaches, the highest may still hold up one beyond the arm's
     reach: in Table 4.2's case 1 at thesis size, with the thesis' rule (no footprints), 58 of
@@ -109,9 +101,6 @@ def choose_brick(
     free = ok & ~covered_bricks(bricks)
     any_ok = jnp.any(ok)
     pool = jnp.where(jnp.any(free), free, ok)
-    if observed is not None:
-        seen = free & observed
-        pool = jnp.where(jnp.any(seen), seen, pool)
     index = jnp.argmax(jnp.where(pool, bricks.position[:, 2], -jnp.inf))
     code = jnp.where(any_ok, status.OK, status.NO_REACHABLE_BRICK).astype(jnp.int32)
     return BrickChoice(jnp.where(any_ok, index, -1).astype(jnp.int32), any_ok, code)

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from nbv.candidates import Candidates
-from nbv.grid import bilinear, cell_centres, inside_grid, nearest
+from nbv.grid import bilinear, inside_grid, nearest
 from nbv.mapview import MapView, surface_normals, surface_points
 from nbv.robot import RobotSpec, arm_base, camera_pose
 
@@ -59,7 +59,6 @@ __all__ = [
     "brick_reachable",
     "combine",
     "covered_bricks",
-    "observed_bricks",
     "factor_scores",
     "failure_penalty",
     "footprints",
@@ -273,37 +272,6 @@ def covered_bricks(
     n = z.shape[0]
     others = bricks.valid[None, :] & ~jnp.eye(n, dtype=bool)
     return bricks.valid & jnp.any(above & overlap & others, axis=1)
-
-
-def observed_bricks(
-    view: MapView, bricks: BrickBelief, *, max_variance: float | Array = 0.2
-) -> Bool[Array, " B"]:
-    """Known bricks whose whole footprint the map has observed: every ground cell whose centre
-    lies inside the footprint capsule (`BrickBelief.half_axis`, `radius`) has normalised map
-    variance at most `max_variance` (`MapView.variance`: 0 certain, 1 never observed).
-
-    A brick another brick rests on hides part of its top from the camera, so its footprint
-    keeps unobserved cells there even when the brick above was never seen (and so is not in
-    `bricks` for `covered_bricks`). In Table 4.2's thesis-sized runs with the default loop,
-    none of the 100 picks of bricks observed so (at the planning view, threshold 0.2) made a
-    fall; the 200 others made all 21. A footprint with no cell centre inside (thinner than a
-    cell) reads the cell nearest its centre. Without footprints every brick counts as
-    observed (all True).
-    """
-    if bricks.half_axis is None or bricks.radius is None:
-        return jnp.ones(bricks.valid.shape, bool)
-    cells = cell_centres(view.grid).reshape(-1, 2)
-    variance = view.variance.reshape(-1)
-
-    def one(xy, half, radius):
-        a, b = xy - half, xy + half
-        dist = jax.vmap(lambda c: _point_segment_distance(c, a, b))(cells)
-        inside = dist < radius
-        inside = jnp.where(jnp.any(inside), inside, dist <= jnp.min(dist))
-        return jnp.max(jnp.where(inside, variance, 0.0)) <= max_variance
-
-    seen = jax.vmap(one)(bricks.position[:, :2], bricks.half_axis, bricks.radius)
-    return bricks.valid & seen
 
 
 class FailureMemory(eqx.Module):

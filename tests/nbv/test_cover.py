@@ -11,15 +11,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from nbv.grid import GroundGrid, cell_centres
-from nbv.mapview import MapView
 from nbv.robot import RobotSpec, arm_base
 from nbv.select import choose_brick
 from nbv.utility import (
     BrickBelief,
     covered_bricks,
     footprints,
-    observed_bricks,
     pick_order,
     segment_distance,
 )
@@ -205,74 +202,3 @@ def test_choose_brick_passes_over_a_covered_top_and_falls_back_when_all_are_cove
     np.testing.assert_allclose(np.asarray(PICK_ORDER(both, only_covered, ROBOT)), [0.0, 0.7])
     fallback = PICK_ORDER(both, only_covered, ROBOT, jnp.asarray([True, False]))
     assert float(fallback[0]) == pytest.approx(0.5)
-
-
-def _view(variance, dtype=jnp.float64):
-    grid = GroundGrid.around([0.0, 0.0], 1.5, 0.1)
-    zeros = jnp.zeros(grid.shape, dtype)
-    return MapView.from_arrays(grid, zeros, jnp.asarray(variance, dtype), zeros)
-
-
-def _dense_observed(view, bricks, max_variance):
-    """Per brick, the largest variance of the cells whose centre lies inside the capsule."""
-    cells = np.asarray(cell_centres(view.grid)).reshape(-1, 2)
-    variance = np.asarray(view.variance).reshape(-1)
-    out = []
-    for xy, half, radius, ok in zip(
-        np.asarray(bricks.position)[:, :2],
-        np.asarray(bricks.half_axis),
-        np.asarray(bricks.radius),
-        np.asarray(bricks.valid),
-        strict=True,
-    ):
-        a, b = xy - half, xy + half
-        t = np.clip(((cells - a) @ (b - a)) / max((b - a) @ (b - a), 1e-300), 0.0, 1.0)
-        inside = np.linalg.norm(cells - (a + t[:, None] * (b - a)), axis=-1) < radius
-        out.append(bool(ok) and variance[inside].max() <= max_variance)
-    return np.asarray(out)
-
-
-@pytest.mark.parametrize("jit", [False, True])
-def test_observed_bricks_hand_case_and_dense_oracle(x64, jit):
-    # Brick 0 (east-west, 0.6 m) has an unobserved patch over its east end; brick 1 none.
-    bricks = flat_bricks([(0.0, 0.3, 0.1, 0.0, GREEN), (0.0, -0.5, 0.1, 0.0, GREEN)])
-    view = _view(np.zeros((30, 30)))
-    variance = np.zeros((30, 30))
-    variance[17:19, 17:19] = 0.9  # cells with centres x, y in (0.2, 0.4)
-    patched = _view(variance)
-    observed = jax.jit(observed_bricks) if jit else observed_bricks
-    np.testing.assert_array_equal(np.asarray(observed(view, bricks)), [True, True])
-    np.testing.assert_array_equal(np.asarray(observed(patched, bricks)), [False, True])
-    np.testing.assert_array_equal(
-        np.asarray(observed(patched, bricks, max_variance=0.95)), [True, True]
-    )
-    # Invalid slots are never observed; without footprints every known brick is.
-    one = with_valid(bricks, [False, True])
-    np.testing.assert_array_equal(np.asarray(observed(view, one)), [False, True])
-    plain = BrickBelief(bricks.position, bricks.valid)
-    np.testing.assert_array_equal(np.asarray(observed(patched, plain)), [True, True])
-    # Random fields and bricks against the dense loop.
-    rng = np.random.default_rng(0)
-    for _ in range(5):
-        rows = [
-            (*rng.uniform(-1.0, 1.0, 2), 0.1, rng.uniform(0, np.pi), GREEN) for _ in range(6)
-        ]
-        many = flat_bricks(rows)
-        field = _view(rng.uniform(0.0, 1.0, (30, 30)) ** 4)
-        np.testing.assert_array_equal(
-            np.asarray(observed(field, many, max_variance=0.5)), _dense_observed(field, many, 0.5)
-        )
-
-
-def test_choose_brick_prefers_an_observed_uncovered_brick(x64):
-    pose = jnp.asarray([0.0, 0.0, 0.0])
-    x, y = _ahead(pose, 0.6)
-    bricks = flat_bricks([(x, y, 0.5, np.pi / 2, GREEN), (x - 0.2, y + 0.4, 0.1, 0.0, GREEN)])
-    # Both free and in reach; 0 is higher but not observed.
-    assert int(CHOOSE(pose, bricks, ROBOT).index) == 0
-    observed = jnp.asarray([False, True])
-    for choose in (choose_brick, CHOOSE):
-        assert int(choose(pose, bricks, ROBOT, observed=observed).index) == 1
-    # No observed free brick in reach: the highest free one, as without the preference.
-    none_seen = CHOOSE(pose, bricks, ROBOT, observed=jnp.asarray([False, False]))
-    assert int(none_seen.index) == 0 and bool(none_seen.valid)

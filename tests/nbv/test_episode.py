@@ -16,7 +16,7 @@ import pytest
 
 from nbv import status
 from nbv.episode import EpisodeSpec, run_episodes, thesis_loop
-from nbv.grid import GroundGrid, cell_centres
+from nbv.grid import GroundGrid
 
 sys.path.insert(0, str(Path(__file__).parent))
 from episode_case import SCENES, build_case, records_to_numpy  # noqa: E402
@@ -195,10 +195,9 @@ def test_a_pick_takes_the_brick_out_of_the_map(case):
     np.testing.assert_allclose(np.asarray(state.belief.half_axis[0])[seen], np.asarray(half)[seen])
     np.testing.assert_allclose(np.asarray(state.belief.radius[0])[seen], np.asarray(radius)[seen])
     weights = jax.tree.map(lambda w: jnp.full((1,), w, start.dtype), UtilityWeights())
-    view = stages.map_view(maps)
-    selection, cands, _ = stages.plan(view, state, weights)
+    selection, cands, _ = stages.plan(stages.map_view(maps), state, weights)
     state, _ = stages.drive(state, selection, cands, stages.true_height(state.sim))
-    outcome = stages.pick(state, view)
+    outcome = stages.pick(state)
     assert state.belief.half_axis is not None and outcome.state.belief.half_axis is not None
     assert bool(outcome.success[0])
     b = int(outcome.brick[0])
@@ -219,46 +218,3 @@ def test_a_pick_takes_the_brick_out_of_the_map(case):
     np.testing.assert_array_equal(np.asarray(after.valid), np.asarray(one.valid & ~in_box(one)))
     kept = stages.forget(maps, outcome.box, jnp.zeros(1, bool))
     np.testing.assert_array_equal(np.asarray(kept.valid), np.asarray(maps.valid))
-
-
-def test_pick_observed_passes_over_the_brick_whose_footprint_the_map_has_not_seen(case):
-    """Two bricks side by side, both in reach and as high: the pick takes the first (the tie
-    goes to the lower index) unless `pick_observed` is set and the map has not observed its
-    footprint, when it takes the other."""
-    import dataclasses
-
-    from nbv.episode import init_agent, pick_brick
-    from nbv.mapview import MapView
-    from nbv.utility import BrickBelief, observed_bricks
-    from scenes import quat_to_matrix
-    from scenes.physics import object_positions, object_quaternions
-
-    stages, sims, _ = case
-    spec, model = stages.spec, stages.model
-    sim = jax.tree.map(lambda a: a[0], sims)
-    centres = np.asarray(object_positions(model, sim.qpos))
-    pose = jnp.asarray([centres[:, 0].mean() - 0.75, centres[:, 1].mean(), 0.0])
-    state = init_agent(model, sim, pose, spec)
-    belief = BrickBelief.from_poses(
-        jnp.asarray(centres),
-        quat_to_matrix(object_quaternions(model, sim.qpos)),
-        jnp.asarray(model.extents),
-        jnp.ones(centres.shape[0], bool),
-    )
-    state = eqx.tree_at(lambda s: s.belief, state, belief)
-    zeros = jnp.zeros(spec.grid.shape, centres.dtype)
-    seen = MapView.from_arrays(spec.grid, zeros, zeros, zeros)
-    pick = eqx.filter_jit(pick_brick)  # one compile per spec (static) and view structure
-    first = int(pick(model, state, spec).brick)
-    assert first >= 0
-    # The map has not observed the first brick's footprint (all of it, and nothing else).
-    cells = np.asarray(cell_centres(spec.grid))
-    near = np.linalg.norm(cells - centres[first, :2], axis=-1) < 0.15
-    unseen = MapView.from_arrays(spec.grid, zeros, jnp.asarray(near, zeros.dtype), zeros)
-    ok = np.asarray(observed_bricks(unseen, belief))
-    assert not ok[first] and ok[1 - first]
-    prefer = dataclasses.replace(spec, pick_observed=0.2)
-    assert int(pick(model, state, spec, unseen).brick) == first  # the option is off
-    assert int(pick(model, state, prefer, seen).brick) == first  # all observed
-    other = pick(model, state, prefer, unseen)
-    assert bool(other.success) and int(other.brick) == 1 - first
