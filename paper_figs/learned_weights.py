@@ -100,7 +100,7 @@ def run(quick: bool, out: Path) -> list[Row]:
         tag = "_".join(f"{w:.3f}" for w in fitted["weights"])
         r = run_slots(
             out,
-            f"heldout{g}_{tag}_detours_close",  # the name (and so the keys) of the first such runs
+            f"heldout{g}_{tag}_detours_close",  # as the first runs with the options: same keys
             slots + slots,
             "ours",
             quick,
