@@ -109,6 +109,14 @@ def episode_spec(quick: bool) -> EpisodeSpec:
     )
 
 
+def spec_tag(quick: bool) -> str:
+    """``quick`` or ``full`` and a digest of the episode spec's static options (its pytree
+    structure: loop options, sizes, budgets), so that cached episodes of another spec, such as
+    a folder filled before the loop's defaults changed, are not read back as this one's."""
+    structure = str(jax.tree_util.tree_structure(episode_spec(quick)))
+    return f"{'quick' if quick else 'full'}_{zlib.crc32(structure.encode()):08x}"
+
+
 _STAGES: dict = {}
 _SETTLE: dict = {}
 
@@ -260,7 +268,7 @@ def _run_batch(out, name, slots, weights, method, quick, record, cycles) -> dict
             )
         return records
 
-    return cached(out, f"nbv_{'quick' if quick else 'full'}_{name}_{method}", compute)
+    return cached(out, f"nbv_{spec_tag(quick)}_{name}_{method}", compute)
 
 
 def _concat(parts: list[dict]) -> dict:

@@ -37,6 +37,7 @@ from paper_figs._nbv_runs import (  # noqa: E402
     cached,
     episode_spec,
     run_slots,
+    spec_tag,
 )
 from paper_figs.registry import Row  # noqa: E402
 
@@ -81,7 +82,7 @@ def learned(out: Path, quick: bool) -> dict:
             "validation_decisions": int(held_back.current.shape[0]),
         }
 
-    return cached(out, f"nbv_learned_v3_{'quick' if quick else 'full'}", compute)
+    return cached(out, f"nbv_learned_v3_{spec_tag(quick)}", compute)
 
 
 def run(quick: bool, out: Path) -> list[Row]:
