@@ -95,7 +95,9 @@ def quaternion_log(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3"]:
     q = canonical(jnp.asarray(q))
     w, u = q[..., 0], q[..., 1:]
     s = _safe_norm(u)
-    angle = 2 * jnp.arctan2(s, w)
+    # arctan2's gradient is 0/0 at (0, 0): the zero quaternion (a padding row) goes through
+    # with w = 1 (double-where), so its log is 0 with a zero gradient, not NaN
+    angle = 2 * jnp.arctan2(s, jnp.where((s > 0) | (w != 0), w, 1))
     small = s < 1e-6
     ratio = jnp.where(small, 2 / jnp.where(w > 0, w, 1), angle / jnp.where(small, 1, s))
     return ratio[..., None] * u
@@ -104,7 +106,9 @@ def quaternion_log(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3"]:
 def rotation_angle(a: Float[ArrayLike, "*b 4"], b: Float[ArrayLike, "*b 4"]):
     """Geodesic distance (radians, in `[0, pi]`) between the rotations `a` and `b`."""
     rel = quaternion_multiply(_conjugate(canonical(jnp.asarray(a))), canonical(jnp.asarray(b)))
-    return 2 * jnp.arctan2(_safe_norm(rel[..., 1:]), jnp.abs(rel[..., 0]))
+    s, w = _safe_norm(rel[..., 1:]), jnp.abs(rel[..., 0])
+    # a zero quaternion makes `rel` zero: angle 0 with a zero gradient (double-where)
+    return 2 * jnp.arctan2(s, jnp.where((s > 0) | (w != 0), w, 1))
 
 
 def quaternion_to_matrix(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3 3"]:
@@ -209,6 +213,14 @@ def _geodesic_mean(q, w, rtol, atol, kind: str, max_steps: int):
     return jnp.where(jnp.sum(w) > 0, mean, jnp.asarray([1.0, 0, 0, 0], q.dtype))
 
 
+def _solve_in_default_float(q, w, rtol, atol, kind: str, max_steps: int):
+    # optimistix keeps part of its solver state in the default float dtype: float32 inputs
+    # under x64 are solved in float64 and the mean cast back (gradients pass the casts)
+    work = jnp.promote_types(q.dtype, jnp.result_type(float))
+    mean = _geodesic_mean(q.astype(work), w.astype(work), rtol, atol, kind, max_steps)
+    return mean.astype(q.dtype)
+
+
 def geodesic_l2_mean(
     q: Float[ArrayLike, "T 4"],
     weights: Float[ArrayLike, " T"] | None = None,
@@ -219,7 +231,7 @@ def geodesic_l2_mean(
 ) -> Float[Array, " 4"]:
     """The (weighted) Karcher mean on SO(3), from the chordal mean (module docstring)."""
     q, w = _weights(q, weights)
-    return _geodesic_mean(q, w, rtol, atol, "l2", int(max_steps))
+    return _solve_in_default_float(q, w, rtol, atol, "l2", int(max_steps))
 
 
 def geodesic_l1_mean(
@@ -232,7 +244,7 @@ def geodesic_l1_mean(
 ) -> Float[Array, " 4"]:
     """The (weighted) geodesic median on SO(3) by Weiszfeld's iteration (module docstring)."""
     q, w = _weights(q, weights)
-    return _geodesic_mean(q, w, rtol, atol, "l1", int(max_steps))
+    return _solve_in_default_float(q, w, rtol, atol, "l1", int(max_steps))
 
 
 def mean_rotation(

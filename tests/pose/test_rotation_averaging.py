@@ -148,3 +148,34 @@ def test_vmap_matches_loop_and_gradients_finite(x64):
     e[3, 1] = 1e-6
     fd = (float(chordal_l2_mean(q0 + e)[2]) - float(chordal_l2_mean(q0 - e)[2])) / 2e-6
     assert float(g[3, 1]) == pytest.approx(fd, abs=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("fn", [chordal_l2_mean, geodesic_l2_mean, geodesic_l1_mean])
+def test_padding_rows_leave_gradients_finite_and_unchanged(dtype, fn):
+    """A zero quaternion (a padding row of a fixed-size batch) must not poison the gradient:
+    the gradient on the real rows equals the unpadded one, and is zero on the padding."""
+    q = wxyz(noisy(21, 6, sigma=0.3)[0]).astype(dtype)
+    padded = np.vstack([q, np.zeros((2, 4), dtype)])
+    c = jnp.asarray([0.3, 0.1, -0.2, 0.5], dtype)
+    tol = dict(rtol=2e-3, atol=2e-4) if dtype == np.float32 else dict(rtol=1e-7, atol=1e-9)
+
+    def loss(x):
+        return jnp.sum(fn(x) * c)
+
+    g_pad = np.asarray(jax.grad(loss)(jnp.asarray(padded)))
+    g = np.asarray(jax.grad(loss)(jnp.asarray(q)))
+    assert g_pad.dtype == dtype
+    assert np.isfinite(g_pad).all()
+    np.testing.assert_allclose(g_pad[:6], g, **tol)
+    np.testing.assert_array_equal(g_pad[6:], 0)
+    # the loss through angles of a padded batch (rotation_angle of a zero row) stays finite
+    g_angle = jax.grad(lambda x: jnp.sum(rotation_angle(x, fn(x))))(jnp.asarray(padded))
+    assert np.isfinite(np.asarray(g_angle)).all()
+    if dtype == np.float64:  # against central finite differences on a real row
+        h = 1e-6
+        for i, j in ((1, 0), (4, 3)):
+            e = np.zeros_like(padded)
+            e[i, j] = h
+            fd = (float(loss(padded + e)) - float(loss(padded - e))) / (2 * h)
+            assert g_pad[i, j] == pytest.approx(fd, abs=1e-5)
