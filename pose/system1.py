@@ -65,9 +65,15 @@ class System1Config(eqx.Module):
     (`"knn"`: the nearest within the radius, PCL's semantics; `"radius"`: any within it),
     `smoothness` (rad), `curvature_threshold`, `min_segment_size`. Surfaces:
     `min_surface_points` (eq. 5.19's `N_th`), `dims` (the model's three edge lengths, m),
-    `rect_tolerance` (relative). Scores (eq. 5.22): `d0, d_scale, a0, a_scale, n0, n_scale`;
-    `T_base_cam` (camera-to-base 4x4). Capacities: `capacity` (voxel slots), `max_segments`,
-    `max_iterations`, `max_candidates`.
+    `rect_tolerance` (relative), `extents` (`"box"`: a surface's edge lengths are the
+    extents `max - min` of its points along its PCA x and y axes and its face centre is the
+    centre of that box; `"symmetric"`: eq. 5.20's `w = 2 max|x|`, `h = 2 max|y|` about the
+    PCA mean, which is then the face centre). Scores (eq. 5.22): `d0, d_scale, a0, a_scale,
+    n0, n_scale`, `score_range` (`"unit"`: each sigmoid mapped affinely from `(-1, 1)` to
+    `(0, 1)` before the product, eq. 5.23; `"signed"`: eq. 5.22 as printed), `T_base_cam`
+    (camera-to-base 4x4). Capacities: `capacity` (voxel slots; the default holds a full
+    640x480 frame at 1 cm voxels), `max_segments`, `max_iterations` (label-propagation
+    rounds), `max_candidates`.
     """
 
     leaf: float = 0.01
@@ -93,8 +99,10 @@ class System1Config(eqx.Module):
     use_hue: bool = eqx.field(static=True, default=False)
     n_neighbours: int = eqx.field(static=True, default=30)
     neighbours: str = eqx.field(static=True, default="knn")
+    extents: str = eqx.field(static=True, default="box")
+    score_range: str = eqx.field(static=True, default="unit")
     min_segment_size: int = eqx.field(static=True, default=50)
-    capacity: int = eqx.field(static=True, default=32768)
+    capacity: int = eqx.field(static=True, default=131072)
     max_segments: int = eqx.field(static=True, default=64)
     max_iterations: int = eqx.field(static=True, default=64)
     max_candidates: int = eqx.field(static=True, default=256)
@@ -103,32 +111,48 @@ class System1Config(eqx.Module):
 class Surfaces(eqx.Module):
     """The candidate surfaces of one frame (`C = max_segments` slots, segment order).
 
-    **Fields:** `frames` (`PCAFrame`, z away from the camera), `width`, `height` (eq. 5.20),
-    `count` (points), `is_rectangle` (matches a model face), `depth` (the model dimension
-    behind the matched face), `scores` (`float[C, 4]`: `s_d, s_theta, s_N, s_f`), `valid`
-    (a segment with at least `min_surface_points` points and a valid PCA frame).
+    All in the camera frame (m). **Fields:** `frames` (`PCAFrame`, z away from the camera),
+    `lower`, `upper` (`float[C, 2]`: the least and greatest coordinates of the surface's
+    points along its PCA x and y axes, relative to the PCA mean), `width`, `height` (the edge
+    lengths, `config.extents`), `centre` (`float[C, 3]`: the face centre, on the surface's
+    plane through the PCA mean), `count` (points), `is_rectangle` (the edge lengths match a
+    model face `(a, b)`: `|w - a| <= tol a` and `|h - b| <= tol b`), `partial` (not a
+    rectangle, but one edge matches a model edge and the other is shorter than its model
+    edge by more than `tol`: a face that may be partly hidden), `depth` (the model dimension
+    behind the matched face), `scores` (`float[C, 4]`: `s_d, s_theta, s_N, s_f`), `valid` (a
+    segment with at least `min_surface_points` points and a valid PCA frame).
     """
 
     frames: PCAFrame
+    lower: Float[Array, "C 2"]
+    upper: Float[Array, "C 2"]
     width: Float[Array, " C"]
     height: Float[Array, " C"]
+    centre: Float[Array, "C 3"]
     count: Int[Array, " C"]
     is_rectangle: Bool[Array, " C"]
+    partial: Bool[Array, " C"]
     depth: Float[Array, " C"]
     scores: Float[Array, "C 4"]
     valid: Bool[Array, " C"]
 
 
 class FramePose(eqx.Module):
-    """The best surface's pose (camera frame).
+    """The best surface's pose (camera frame, m), one frame or averaged over frames.
 
-    **Fields:** `centroid` (`float[3]`, the surface's PCA mean), `rotation` (`float[3, 3]`,
-    columns x along the longer edge, z away from the camera), `quaternion` (`float[4]`),
-    `object_centre` (`float[3]`), `width`, `height`, `score`, `index` (its surface slot),
-    `found` (`bool[]`: a rectangle was found; otherwise the rest is a finite placeholder).
+    **Fields:** `centroid` (`float[3]`, the surface's PCA mean: eq. 5.24's `c_t`),
+    `face_centre` (`float[3]`, the centre of the matched face, `Surfaces.centre`), `rotation`
+    (`float[3, 3]`, columns x along the longer edge, z away from the camera, into the
+    object), `quaternion` (`float[4]`), `object_centre` (`float[3]`: `face_centre + D / 2 z`
+    with `D` the model's dimension behind the face), `width`, `height`, `score`, `index` (its
+    surface slot), `found` (`bool[]`: a surface passed the rectangle test; otherwise the other
+    fields are finite placeholders: zeros, the identity, index -1), `degraded` (`bool[]`: a
+    capacity overflowed (voxels, neighbours, normals) or region growing did not converge in
+    `max_iterations`, so the result came from an incomplete or unfinished segmentation).
     """
 
     centroid: Float[Array, "*t 3"]
+    face_centre: Float[Array, "*t 3"]
     rotation: Float[Array, "*t 3 3"]
     quaternion: Float[Array, "*t 4"]
     object_centre: Float[Array, "*t 3"]
@@ -137,17 +161,21 @@ class FramePose(eqx.Module):
     score: Float[Array, "*t"]
     index: Int[Array, "*t"]
     found: Bool[Array, "*t"]
+    degraded: Bool[Array, "*t"]
 
 
 class System1Frame(eqx.Module):
-    """Everything System 1 computed on one frame: the filtered voxel `cloud`, its `normals`,
-    the region-growing `segments`, the `surfaces` and the `best` surface's `FramePose`."""
+    """Everything System 1 computed on one frame: the filtered voxel `cloud` (its `overflow`
+    covers the voxel grid, neighbour and normal capacities), its `normals`, the
+    region-growing `segments`, the `surfaces`, the `best` surface's `FramePose` and
+    `degraded` (`bool[]`, as `FramePose.degraded`)."""
 
     cloud: Cloud
     normals: Normals
     segments: Segments
     surfaces: Surfaces
     best: FramePose
+    degraded: Bool[Array, ""]
 
 
 def sigmoid_score(x, x0, scale):
@@ -164,44 +192,85 @@ def _model_faces(dims):
     return faces, depth
 
 
+def _extents(points, labels, frames: PCAFrame, c: int, mode: str):
+    """Per surface: `lower`, `upper` (`(C, 2)`), `width`, `height` and the face centre offset
+    `(C, 2)` along the PCA x and y axes from the mean."""
+    inside = labels >= 0
+    seg = jnp.where(inside, labels, c)
+    own = jnp.clip(seg, 0, c - 1)
+    local = jnp.einsum("nij,ni->nj", frames.axes[own], points - frames.mean[own])[:, :2]
+    big = jnp.asarray(jnp.inf, points.dtype)
+    lo = jax.ops.segment_min(jnp.where(inside[:, None], local, big), seg, c + 1)[:c]
+    hi = jax.ops.segment_max(jnp.where(inside[:, None], local, -big), seg, c + 1)[:c]
+    some = (frames.count > 0)[:, None]
+    lo, hi = jnp.where(some, lo, 0), jnp.where(some, hi, 0)
+    if mode == "box":
+        size, offset = hi - lo, (lo + hi) / 2
+    elif mode == "symmetric":
+        # eq. 5.20: twice the farthest point from the PCA mean, which is taken as the centre
+        size, offset = 2 * jnp.maximum(-lo, hi), jnp.zeros_like(lo)
+    else:
+        raise ValueError(f"extents must be 'box' or 'symmetric', got {mode!r}")
+    return lo, hi, size[:, 0], size[:, 1], offset
+
+
 def _surfaces(points, labels, config: System1Config) -> Surfaces:
     c = config.max_segments
+    dtype = points.dtype
     frames = orient_towards(pca_per_label(points, labels, c), jnp.asarray([0.0, 0.0, 1.0]))
-    seg = jnp.where(labels >= 0, labels, c)
-    own = jnp.clip(seg, 0, c - 1)
-    local = jnp.einsum("nij,ni->nj", frames.axes[own], points - frames.mean[own])
-    reach = jax.ops.segment_max(jnp.where(labels[:, None] >= 0, jnp.abs(local), 0), seg, c + 1)
-    width, height = 2 * reach[:c, 0], 2 * reach[:c, 1]
-    faces, depths = _model_faces(jnp.asarray(config.dims, points.dtype))
+    lo, hi, width, height, offset = _extents(points, labels, frames, c, config.extents)
+    centre = frames.mean + jnp.einsum("cij,cj->ci", frames.axes[:, :, :2], offset)
+    faces, depths = _model_faces(jnp.asarray(config.dims, dtype))
+    a, b = faces[None, :, 0], faces[None, :, 1]
     tol = config.rect_tolerance
-    match = (jnp.abs(width[:, None] - faces[None, :, 0]) <= tol * faces[None, :, 0]) & (
-        jnp.abs(height[:, None] - faces[None, :, 1]) <= tol * faces[None, :, 1]
-    )
+    w, h = width[:, None], height[:, None]
+    err_w, err_h = jnp.abs(w - a) / a, jnp.abs(h - b) / b
+    match = (err_w <= tol) & (err_h <= tol)
+    # a partly hidden face keeps one full-length edge; the other is short
+    part = ((err_w <= tol) & (h < (1 - tol) * b)) | ((err_h <= tol) & (w < (1 - tol) * a))
+    part = part | ((jnp.abs(w - b) <= tol * b) & (h < (1 - tol) * a))
+    # the closest of the matching faces (faces of equal size give the same depth)
+    cost = jnp.where(match, err_w + err_h, jnp.inf)
     is_rect = jnp.any(match, axis=1)
-    depth = depths[jnp.argmax(match, axis=1)]
-    T = jnp.asarray(config.T_base_cam, points.dtype)
+    depth = depths[jnp.argmin(cost, axis=1)]
+    T = jnp.asarray(config.T_base_cam, dtype)
     centroid_base = frames.mean @ T[:3, :3].T + T[:3, 3][None, :]
     normal_base = jnp.einsum("ij,cj->ci", T[:3, :3], frames.axes[:, :, 2])
     d = jnp.linalg.norm(centroid_base, axis=1)
-    a = jnp.arcsin(jnp.clip(jnp.abs(normal_base[:, 2]), 0, 1))
-    s_d = sigmoid_score(d, config.d0, config.d_scale)
-    s_a = sigmoid_score(a, config.a0, config.a_scale)
-    s_n = sigmoid_score(frames.count.astype(points.dtype), config.n0, config.n_scale)
-    scores = jnp.stack([s_d, s_a, s_n, s_d * s_a * s_n], axis=1)
+    angle = jnp.arcsin(jnp.clip(jnp.abs(normal_base[:, 2]), 0, 1))
+    raw = [
+        sigmoid_score(d, config.d0, config.d_scale),
+        sigmoid_score(angle, config.a0, config.a_scale),
+        sigmoid_score(frames.count.astype(dtype), config.n0, config.n_scale),
+    ]
+    if config.score_range == "unit":
+        # the thesis maps each criterion to [0, 1] before the product (eq. 5.23); eq. 5.22's
+        # sigmoid spans (-1, 1), and a product of signed scores would rank two poor criteria
+        # (two negative factors) above one poor criterion
+        s = [(x + 1) / 2 for x in raw]
+    elif config.score_range == "signed":
+        s = raw
+    else:
+        raise ValueError(f"score_range must be 'unit' or 'signed', got {config.score_range!r}")
+    scores = jnp.stack([s[0], s[1], s[2], s[0] * s[1] * s[2]], axis=1)
     valid = frames.valid & (frames.count >= config.min_surface_points)
     return Surfaces(
         frames=frames,
+        lower=lo,
+        upper=hi,
         width=width,
         height=height,
+        centre=centre,
         count=frames.count,
         is_rectangle=is_rect & valid,
+        partial=jnp.any(part, axis=1) & ~is_rect & valid,
         depth=depth,
         scores=scores,
         valid=valid,
     )
 
 
-def _best(surfaces: Surfaces) -> FramePose:
+def _best(surfaces: Surfaces, degraded) -> FramePose:
     ok = surfaces.is_rectangle
     score = jnp.where(ok, surfaces.scores[:, 3], -jnp.inf)
     i = jnp.argmax(score)
@@ -209,10 +278,13 @@ def _best(surfaces: Surfaces) -> FramePose:
     f = surfaces.frames
     dtype = f.mean.dtype
     R = jnp.where(found, f.axes[i], jnp.eye(3, dtype=dtype))
-    c = jnp.where(found, f.mean[i], 0)
-    centre = c + surfaces.depth[i] / 2 * R[:, 2]
+    face = jnp.where(found, surfaces.centre[i], 0)
+    # the object's centre lies half the model depth behind the face centre, along the face
+    # normal (z points into the object)
+    centre = face + surfaces.depth[i] / 2 * R[:, 2]
     return FramePose(
-        centroid=c,
+        centroid=jnp.where(found, f.mean[i], 0),
+        face_centre=face,
         rotation=R,
         quaternion=matrix_to_quaternion(R),
         object_centre=jnp.where(found, centre, 0),
@@ -221,6 +293,7 @@ def _best(surfaces: Surfaces) -> FramePose:
         score=jnp.where(found, surfaces.scores[i, 3], 0),
         index=jnp.where(found, i, -1),
         found=found,
+        degraded=jnp.asarray(degraded, bool),
     )
 
 
@@ -276,9 +349,16 @@ def _detect_surfaces(cloud: Cloud, config: System1Config) -> System1Frame:
     )
     labels = jnp.where(segments.labels < config.max_segments, segments.labels, -1)
     surfaces = _surfaces(c.points, labels, config)
-    c = eqx.tree_at(lambda x: x.overflow, c, c.overflow | normals.overflow | nb.overflow)
+    overflow = c.overflow | normals.overflow | nb.overflow
+    c = eqx.tree_at(lambda x: x.overflow, c, overflow)
+    degraded = overflow | ~segments.converged
     return System1Frame(
-        cloud=c, normals=normals, segments=segments, surfaces=surfaces, best=_best(surfaces)
+        cloud=c,
+        normals=normals,
+        segments=segments,
+        surfaces=surfaces,
+        best=_best(surfaces, degraded),
+        degraded=degraded,
     )
 
 
@@ -287,7 +367,8 @@ def detect_surfaces(cloud: Cloud, config: System1Config | None = None) -> System
 
     **Arguments:** `cloud` (a camera-frame `Cloud`, organised or not), `config` (default
     `System1Config()`). **Returns:** a `System1Frame`; `best.found` is false when no surface
-    passed the rectangle test.
+    passed the rectangle test, and `best.degraded` is true when a capacity overflowed or region
+    growing did not converge (the answer may then be wrong though `found` is true).
     """
     return _detect_surfaces(cloud, System1Config() if config is None else config)
 
@@ -300,17 +381,20 @@ def _half_turn_aligned(R, reference):
 
 
 def average_poses(poses: FramePose, *, gate: float = 0.1) -> FramePose:
-    """Average per-frame poses (a leading frame axis) of the same surface (eqs. 5.24-5.28).
+    """Average per-frame poses (a leading frame axis `T`) of the same surface (eqs. 5.24-5.28).
 
     The thesis assumes every frame selects the same surface. Frames that picked another one
     are left out: the reference is the found frame with the most found frames within `gate`
-    metres of its centroid (ties: the first), and only frames within `gate` of it count.
-    Centroids and object centres: their mean (eq. 5.24). Orientation: frames aligned to the
-    reference within the rectangle's half-turn symmetry, then the chordal L2 mean of their
-    quaternions (eq. 5.28). With no frame found, `found` is false.
+    metres of its face centre (ties: the first), and only the found frames within `gate` of
+    it count (weights `w_t` in {0, 1}). Positions (centroid, face centre, object centre):
+    `sum_t w_t x_t / sum_t w_t` (eq. 5.24 over the frames that count). Orientation: frames
+    aligned to the reference within the rectangle's half-turn symmetry about z, then the
+    chordal L2 mean of their quaternions, the top eigenvector of `sum_t w_t q_t q_t^T`
+    (eqs. 5.25-5.28). With no frame found, `found` is false. `degraded` is true when any
+    frame was (a degraded frame that found nothing may have missed the surface).
     """
     found = poses.found
-    c = poses.centroid
+    c = poses.face_centre
     d2 = jnp.sum((c[:, None, :] - c[None, :, :]) ** 2, axis=-1)
     close = (d2 <= gate * gate) & found[:, None] & found[None, :]
     support = jnp.where(found, jnp.sum(close, axis=1), -1)
@@ -327,7 +411,8 @@ def average_poses(poses: FramePose, *, gate: float = 0.1) -> FramePose:
     q = chordal_l2_mean(matrix_to_quaternion(aligned), w)
     R = quaternion_to_matrix(q)
     return FramePose(
-        centroid=mean(c),
+        centroid=mean(poses.centroid),
+        face_centre=mean(c),
         rotation=R,
         quaternion=q,
         object_centre=mean(poses.object_centre),
@@ -336,6 +421,7 @@ def average_poses(poses: FramePose, *, gate: float = 0.1) -> FramePose:
         score=mean(poses.score),
         index=poses.index[ref],
         found=total > 0,
+        degraded=jnp.any(poses.degraded),
     )
 
 

@@ -159,6 +159,7 @@ def _poses(R, centroids, found):
     z = jnp.zeros(t)
     return FramePose(
         centroid=jnp.asarray(centroids),
+        face_centre=jnp.asarray(centroids),
         rotation=jnp.asarray(Rs),
         quaternion=jnp.asarray(q),
         object_centre=jnp.asarray(centroids),
@@ -167,6 +168,7 @@ def _poses(R, centroids, found):
         score=z,
         index=jnp.zeros(t, jnp.int32),
         found=jnp.asarray(found),
+        degraded=jnp.zeros(t, bool),
     )
 
 
