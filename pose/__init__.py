@@ -7,7 +7,8 @@
   `hue_filter`, `rgb_to_hsv`; neighbours (`radius_neighbours`, `knn`, `nearest`); normals and
   curvature (`estimate_normals`, `organised_normals`, `normals_from_neighbours`);
   `euclidean_clusters`; `ransac_plane`; `pca`, `pca_per_label`, `orient_towards`; oriented
-  boxes (`box_from_pca`, `box_corners`, exact `box_iou`);
+  boxes (`box_from_pca`, `box_corners`, exact `box_iou`); gravity-aligned boxes on a plane
+  (`gravity_boxes`, footprint rectangles `footprint_rectangle(s)`, `plane_basis`);
 - region growing: `region_growing_reference` (PCL's rules, numba) and `region_growing` (JAX);
 - rotation averaging: `chordal_l2_mean`, `geodesic_l2_mean`, `geodesic_l1_mean`,
   `mean_rotation`, robust `matrix_to_quaternion`;
@@ -30,6 +31,13 @@ from pose.cloud import (
 )
 from pose.clustering import Clusters, euclidean_clusters
 from pose.filters import distance_filter, hue_filter, pass_through, rgb_to_hsv
+from pose.footprint import (
+    FootprintRectangles,
+    footprint_rectangle,
+    footprint_rectangles,
+    gravity_boxes,
+    plane_basis,
+)
 from pose.icp import ICPResult, icp, icp_open3d, plane_model_cloud
 from pose.io import PCD, load_pcd, read_pcd
 from pose.metrics import axis_angle_error, centroid_error, mosd_objects, object_scores
@@ -66,6 +74,7 @@ __all__ = [
     "Cloud",
     "Clusters",
     "Detections",
+    "FootprintRectangles",
     "FramePose",
     "Neighbours",
     "Normals",
@@ -95,10 +104,13 @@ __all__ = [
     "distance_filter",
     "estimate_normals",
     "euclidean_clusters",
+    "footprint_rectangle",
+    "footprint_rectangles",
     "from_depth",
     "from_organised",
     "geodesic_l1_mean",
     "geodesic_l2_mean",
+    "gravity_boxes",
     "hue_filter",
     "icp",
     "icp_open3d",
@@ -117,6 +129,7 @@ __all__ = [
     "pass_through",
     "pca",
     "pca_per_label",
+    "plane_basis",
     "plane_model_cloud",
     "quaternion_multiply",
     "quaternion_to_matrix",

@@ -2,7 +2,18 @@
 
 distance filter -> voxel grid -> RANSAC plane (the supporting surface, assumed to fill much of
 the view) -> Algorithm 1: keep the points off the plane on the camera's side -> Euclidean
-clusters with a minimum size -> a PCA box per cluster, 8 corners in the input frame.
+clusters with a minimum size -> a box per cluster, 8 corners in the input frame.
+
+Boxes (`System2Config.box`): `"gravity"` (default, `pose.footprint.gravity_boxes`): the
+objects rest on the plane, so the box's vertical axis is the plane's normal turned to the
+cameras' side, its horizontal axes the minimum-perimeter (or minimum-area) rectangle of the
+cluster's footprint (its points projected on the plane), its bottom on the plane and its top
+at the cluster's highest point. From a partial view (two faces meeting at an edge) this box
+is the object's, where the PCA box of the same points is turned about 45 degrees and its centre
+pulled towards the camera. With known class extents (`System2Config.extents`, the caller's
+knowledge of the objects, e.g. a brick's size) the box keeps them and extends away from the
+cameras: the faces a camera sees are taken as the near faces. `"pca"` is the thesis' box:
+the extremes of the points along the cluster's principal axes (`boxes_per_label`).
 
 Algorithm 1: with `p_j` the projection of the camera centre `c` on the plane, `v_pc = c - p_j`
 and, for each point `p_i`, `v_pp = p_j - p_i`; `p_i` lies on the camera's side when
@@ -14,7 +25,8 @@ in voxels straddling the range limit).
 
 Two calibrated cameras: `system2_fused` filters each camera's cloud by its own range, moves it
 into the common frame with its `T_world_cam`, fuses them, and runs the same pipeline with the
-first camera's centre for Algorithm 1.
+first camera's centre for Algorithm 1; the gravity box uses all camera centres (up is the
+normal's side of their mean; with class extents, a face is near when any camera sees it).
 
 Every stage is a jit-compiled function with static capacities; the whole pipeline is one
 compiled program (`system2`), vmappable over a batch of frames of the same shape.
@@ -27,12 +39,14 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from pose.boxes import OrientedBox, box_corners
 from pose.cloud import Cloud, concatenate, select, transform
 from pose.clustering import Clusters, euclidean_clusters
 from pose.filters import distance_filter
+from pose.footprint import gravity_boxes
 from pose.pca import PCAFrame, pca_per_label
 from pose.ransac import Plane, plane_distances, ransac_plane
 from pose.voxel import voxel_downsample
@@ -57,6 +71,13 @@ class System2Config(eqx.Module):
     - `capacity`: voxel-cloud slots; `max_neighbours`, `max_candidates`: neighbour search.
     - `cluster_slots`: when at most this many points lie above the plane, they are clustered
       in a compacted cloud of this many slots (same result, less work; `None`: never).
+    - `box`: static, `"gravity"` (the plane's normal up, the footprint's rectangle across:
+      `pose.footprint.gravity_boxes`) or `"pca"` (extremes along the cluster's principal axes,
+      `boxes_per_label`).
+    - `footprint`: static, the gravity box's footprint rectangle, `"perimeter"` (minimum
+      perimeter) or `"area"` (minimum area).
+    - `extents`: optional known class extents `(L, W, H)` in metres (traced; gravity box only):
+      the boxes keep them and extend away from the cameras.
     """
 
     leaf: float = 0.01
@@ -72,6 +93,24 @@ class System2Config(eqx.Module):
     max_neighbours: int = eqx.field(static=True, default=32)
     max_candidates: int = eqx.field(static=True, default=128)
     cluster_slots: int | None = eqx.field(static=True, default=2048)
+    box: str = eqx.field(static=True, default="gravity")
+    footprint: str = eqx.field(static=True, default="perimeter")
+    extents: tuple[float, float, float] | Float[Array, " 3"] | None = None
+
+    def __check_init__(self):
+        if self.box not in ("gravity", "pca"):
+            raise ValueError(f"box must be 'gravity' or 'pca', got {self.box!r}")
+        if self.footprint not in ("perimeter", "area"):
+            raise ValueError(f"footprint must be 'perimeter' or 'area', got {self.footprint!r}")
+        if self.extents is not None:
+            if self.box != "gravity":
+                raise ValueError("class extents need the gravity box (box='gravity')")
+            try:
+                e = np.asarray(self.extents, float)
+            except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+                return  # traced (a config built under jit): checked by `gravity_boxes`
+            if e.shape != (3,) or not (np.isfinite(e).all() and (e > 0).all()):
+                raise ValueError(f"extents must be 3 positive lengths, got {self.extents!r}")
 
 
 class Detections(eqx.Module):
@@ -81,8 +120,10 @@ class Detections(eqx.Module):
 
     - `boxes`: `OrientedBox` with a leading axis of `C = max_clusters` (largest cluster
         first); `corners`: `float[C, 8, 3]` in the input (camera or world) frame.
-    - `valid`: `bool[C]`; `sizes`: `int32[C]` points per cluster; `count`: clusters found.
-    - `frames`: the clusters' `PCAFrame`s.
+    - `valid`: `bool[C]`, a cluster with a box (a gravity box is masked, and its slot invalid,
+        for a degenerate footprint or a cluster not above the plane); `sizes`: `int32[C]`
+        points per cluster; `count`: valid boxes.
+    - `frames`: the clusters' `PCAFrame`s (whichever box is chosen).
     - `plane`: the RANSAC `Plane` (inliers over the voxel cloud).
     - `cloud`: the voxel cloud after the distance filter; `labels`: `int32[M]` cluster of each
         of its slots (`-1` none); `index`: `int32[N]` voxel slot of each input point.
@@ -131,7 +172,7 @@ def boxes_per_label(
     return OrientedBox(center=centre, rotation=frames.axes, extent=hi - lo), frames
 
 
-def _detect(key, cloud: Cloud, index, camera, config: System2Config) -> Detections:
+def _detect(key, cloud: Cloud, index, camera, cameras, config: System2Config) -> Detections:
     plane = ransac_plane(
         key,
         cloud,
@@ -152,13 +193,26 @@ def _detect(key, cloud: Cloud, index, camera, config: System2Config) -> Detectio
         max_candidates=config.max_candidates,
         slots=config.cluster_slots,
     )
-    boxes, frames = boxes_per_label(objects.points, clusters.labels, config.max_clusters)
+    pca_boxes, frames = boxes_per_label(objects.points, clusters.labels, config.max_clusters)
+    if config.box == "pca":
+        boxes, valid = pca_boxes, clusters.valid
+    else:
+        boxes, fitted = gravity_boxes(
+            objects.points,
+            clusters.labels,
+            config.max_clusters,
+            plane.coefficients,
+            cameras,
+            config.extents,
+            criterion=config.footprint,
+        )
+        valid = clusters.valid & fitted
     return Detections(
         boxes=boxes,
         corners=box_corners(boxes),
-        valid=clusters.valid,
+        valid=valid,
         sizes=clusters.sizes,
-        count=jnp.minimum(clusters.count, config.max_clusters),
+        count=jnp.sum(valid).astype(jnp.int32),
         frames=frames,
         plane=plane,
         cloud=cloud,
@@ -172,7 +226,7 @@ def _detect(key, cloud: Cloud, index, camera, config: System2Config) -> Detectio
 def _system2(key, cloud: Cloud, camera, config: System2Config) -> Detections:
     near = distance_filter(cloud, config.max_distance, origin=camera)
     vox = voxel_downsample(near, config.leaf, capacity=config.capacity)
-    return _detect(key, vox.cloud, vox.index, camera, config)
+    return _detect(key, vox.cloud, vox.index, camera, camera[None, :], config)
 
 
 def system2(
@@ -203,8 +257,8 @@ def _system2_fused(key, clouds, T_world_cams, config: System2Config) -> Detectio
         moved.append(transform(near, T))
     fused = concatenate(moved)
     vox = voxel_downsample(fused, config.leaf, capacity=config.capacity)
-    camera = T_world_cams[0][:3, 3]
-    return _detect(key, vox.cloud, vox.index, camera, config)
+    cameras = jnp.stack([T[:3, 3] for T in T_world_cams])
+    return _detect(key, vox.cloud, vox.index, cameras[0], cameras, config)
 
 
 def system2_fused(

@@ -1,0 +1,322 @@
+"""Gravity-aligned boxes of objects resting on a plane: plane normal up, minimum-area footprint.
+
+An object standing on a plane `n . p + d = 0` (unit `n`) is boxed in a frame whose third axis
+is the plane's normal turned to the cameras' side, `u = sigma n` with
+`sigma = sign(mean_k (n . c_k + d))` over the camera centres `c_k` (so `h(p) = u . p + sigma d`
+is a point's height above the plane, positive where the cameras are). With `(e_1, e_2)` an
+orthonormal basis of the plane (`e_1 x e_2 = u`), a point's footprint is
+`q = ((p - m) . e_1, (p - m) . e_2)`, `m` the projection of its cluster's mean on the plane
+(centring keeps float32 coordinates small).
+
+**Footprint rectangle.** The footprint's minimum-area enclosing rectangle: for an angle
+`theta` in `[0, pi/2)` the rectangle with axes `a_1 = (cos theta, sin theta)`,
+`a_2 = (-sin theta, cos theta)` spans the extremes of `q . a_1` and `q . a_2`, area
+`A(theta) = (max q.a_1 - min q.a_1)(max q.a_2 - min q.a_2)` (`theta + pi/2` gives the same
+rectangle). `A` is continuous and its minima lie where a side is collinear with an edge of the
+footprint's convex hull, which a grid cannot hit exactly, so the search is coarse to fine:
+`coarse` equally spaced angles, then around each of the `candidates` best of them (distinct
+local basins are kept apart so a near tie elsewhere is not lost), `levels` rounds of
+`2 subdivisions + 1` angles spanning the previous spacing, each round dividing the spacing by
+`subdivisions`. With the defaults (90, 4, 8, 5) the final spacing is
+`(pi/2) / 90 / 8^5 ~ 5e-7` rad, and the area found exceeds the minimum by at most
+`|dA/dtheta| * spacing` inside the basin found. All per cluster at once: per-point
+projections `(N, T)` reduced by segment min/max over cluster labels, static shapes throughout.
+
+**Box.** Height from the plane to the cluster's highest point, `H = max_i h(p_i)`; the box's
+bottom face lies on the plane. Axes (columns of `rotation`): the footprint rectangle's longer
+side, its shorter side, `u` (right-handed). Centre `m + e (c_1, c_2) + u H / 2`, `(c_1, c_2)`
+the rectangle's centre.
+
+**Known class extents** `(L, W, H_c)` (metres; `L, W` horizontal, `H_c` vertical): the box keeps
+them, the longer of `L, W` along the rectangle's longer side, bottom on the plane. Along each
+footprint axis `a` with visible span `[lo, hi]` (the rectangle's sides), the face at `lo` is
+*seen* when some camera lies in front of its line, `(c_k - m) . a < lo`, the face at `hi`
+when some camera has `(c_k - m) . a > hi`. The visible faces are the near faces, so the box
+extends away from the cameras: only `lo` seen -> the box spans `[lo, lo + E_a]`; only `hi`
+seen -> `[hi - E_a, hi]`; both or neither (the span is then the object's whole width, or no
+face along `a` faces a camera) -> centred on the span. When `E_a >= hi - lo` the box covers
+the visible points; a span wider than the class extent (a bigger object, noise) cannot be
+covered and the box is centred on it. With several cameras this is the union of what each
+sees: a face is near if any camera sees it.
+
+**Masked results** (`valid = False`, box zeros, never NaN): a label with no point; non-finite
+points (ignored, as if unlabelled); a cluster whose highest point is not above the plane; a
+degenerate footprint (one point, or collinear points: the rectangle's shorter side below
+`1024 eps` times the footprint's scale). A non-unit-normalisable plane or non-finite plane or
+camera raises (`eqx.error_if`, also under `jit`).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from pose.boxes import OrientedBox
+
+__all__ = [
+    "FootprintRectangles",
+    "gravity_boxes",
+    "footprint_rectangle",
+    "footprint_rectangles",
+    "plane_basis",
+]
+
+
+class FootprintRectangles(eqx.Module):
+    """Minimum-area rectangles of 2D point groups.
+
+    **Fields:** `angle` (`float[C]`, in `[0, pi/2)`: the first side's direction
+    `(cos, sin)`), `center` (`float[C, 2]`), `extent` (`float[C, 2]`, full side lengths along
+    `(cos, sin)` and `(-sin, cos)`), `area` (`float[C]`), `count` (`int32[C]`, points).
+    Empty groups give zeros.
+    """
+
+    angle: Float[Array, "*batch"]
+    center: Float[Array, "*batch 2"]
+    extent: Float[Array, "*batch 2"]
+    area: Float[Array, "*batch"]
+    count: Int[Array, "*batch"]
+
+
+def plane_basis(up: Float[ArrayLike, " 3"]) -> tuple[Float[Array, " 3"], Float[Array, " 3"]]:
+    """An orthonormal basis `(e_1, e_2)` of the plane normal to the unit `up`, `e_1 x e_2 = up`.
+
+    `e_1` is `up x a` normalised, `a` the coordinate axis least aligned with `up` (never
+    parallel, so the basis is well conditioned and depends smoothly on `up` near a given one).
+    """
+    up = jnp.asarray(up)
+    a = jnp.eye(3, dtype=up.dtype)[jnp.argmin(jnp.abs(up))]
+    e1 = jnp.cross(up, a)
+    e1 = e1 / jnp.linalg.norm(e1)
+    return e1, jnp.cross(up, e1)
+
+
+def _extremes(values, seg, has, n_labels):
+    """Per-label min and max of `values (N, T)` (`seg` = label, `n_labels` = none) -> `(C, T)`."""
+    big = jnp.asarray(jnp.finfo(values.dtype).max, values.dtype)
+    member = (seg < n_labels)[:, None]
+    lo = jax.ops.segment_min(jnp.where(member, values, big), seg, n_labels + 1)[:n_labels]
+    hi = jax.ops.segment_max(jnp.where(member, values, -big), seg, n_labels + 1)[:n_labels]
+    # empty labels: zeros, so no `big - (-big)` overflow reaches an area
+    return jnp.where(has[:, None], lo, 0), jnp.where(has[:, None], hi, 0)
+
+
+def _spans(q, seg, has, n_labels, angles):
+    """Rectangle sides for per-label angles `(C, T)`: `(lo, hi)` along `a_1` and `a_2`."""
+    own = jnp.clip(seg, 0, n_labels - 1)
+    th = angles[own]  # (N, T)
+    cos, sin = jnp.cos(th), jnp.sin(th)
+    u = q[:, :1] * cos + q[:, 1:] * sin
+    v = -q[:, :1] * sin + q[:, 1:] * cos
+    lo1, hi1 = _extremes(u, seg, has, n_labels)
+    lo2, hi2 = _extremes(v, seg, has, n_labels)
+    return lo1, hi1, lo2, hi2
+
+
+def footprint_rectangles(
+    q: Float[ArrayLike, "N 2"],
+    labels: Int[ArrayLike, " N"],
+    n_labels: int,
+    *,
+    criterion: str = "area",
+    coarse: int = 90,
+    candidates: int = 4,
+    subdivisions: int = 8,
+    levels: int = 5,
+) -> FootprintRectangles:
+    """The minimum-area (or minimum-perimeter) enclosing rectangle of each group `labels == c`.
+
+    Coarse-to-fine search over the angle (module docstring); label `-1`, labels `>= n_labels`
+    and non-finite points belong to no group.
+
+    **Arguments:** `q` (`float[N, 2]`, any planar frame, metres), `labels` (`int[N]`),
+    `n_labels` (static), static `criterion` (`"area"`: `w h`; `"perimeter"`: `w + h`) and the
+    search's static sizes `coarse`, `candidates`, `subdivisions`, `levels`.
+
+    **Returns:** `FootprintRectangles` with a leading axis of `n_labels`, in `q`'s frame.
+    """
+    q = jnp.asarray(q)
+    labels = jnp.asarray(labels)
+    dtype = q.dtype
+    ok = (labels >= 0) & (labels < n_labels) & jnp.all(jnp.isfinite(q), axis=1)
+    seg = jnp.where(ok, labels, n_labels)
+    q = jnp.where(ok[:, None], q, 0)
+    count = jax.ops.segment_sum(ok.astype(jnp.int32), seg, n_labels + 1)[:n_labels]
+    has = count > 0
+
+    if criterion not in ("area", "perimeter"):
+        raise ValueError(f"criterion must be 'area' or 'perimeter', got {criterion!r}")
+
+    def objective(angles):
+        lo1, hi1, lo2, hi2 = _spans(q, seg, has, n_labels, angles)
+        if criterion == "area":
+            return (hi1 - lo1) * (hi2 - lo2)
+        return (hi1 - lo1) + (hi2 - lo2)
+
+    step = jnp.pi / 2 / coarse
+    grid = jnp.arange(coarse, dtype=dtype) * step
+    a0 = objective(jnp.broadcast_to(grid, (n_labels, coarse)))  # (C, G)
+    # local minima of the sampled (periodic) area first, so candidates are distinct basins
+    is_min = (a0 <= jnp.roll(a0, 1, axis=1)) & (a0 <= jnp.roll(a0, -1, axis=1))
+    scale = jnp.max(a0, axis=1, keepdims=True) + 1
+    k = min(candidates, coarse)
+    _, idx = lax.top_k(-(a0 + jnp.where(is_min, 0, 2 * scale)), k)
+    best = grid[idx]  # (C, k)
+    j = jnp.arange(-subdivisions, subdivisions + 1, dtype=dtype) / subdivisions
+    for _ in range(levels):
+        trial = (best[:, :, None] + step * j[None, None, :]).reshape(n_labels, -1)
+        a = objective(trial).reshape(n_labels, k, -1)
+        pick = jnp.argmin(a, axis=2)
+        best = jnp.take_along_axis(trial.reshape(n_labels, k, -1), pick[..., None], 2)[..., 0]
+        step = step / subdivisions
+    final = objective(best)  # (C, k)
+    theta = jnp.take_along_axis(best, jnp.argmin(final, axis=1)[:, None], 1)[:, 0]
+    theta = jnp.mod(theta, jnp.pi / 2)
+    lo1, hi1, lo2, hi2 = (x[:, 0] for x in _spans(q, seg, has, n_labels, theta[:, None]))
+    cos, sin = jnp.cos(theta), jnp.sin(theta)
+    m1, m2 = (lo1 + hi1) / 2, (lo2 + hi2) / 2
+    center = jnp.stack([m1 * cos - m2 * sin, m1 * sin + m2 * cos], axis=1)
+    extent = jnp.stack([hi1 - lo1, hi2 - lo2], axis=1)
+    theta = jnp.where(has, theta, 0)
+    return FootprintRectangles(
+        angle=theta, center=center, extent=extent, area=extent[:, 0] * extent[:, 1], count=count
+    )
+
+
+def footprint_rectangle(
+    q: Float[ArrayLike, "N 2"], mask: Bool[ArrayLike, " N"] | None = None, **search
+) -> FootprintRectangles:
+    """The minimum-area (or -perimeter) enclosing rectangle of the selected 2D points
+    (`footprint_rectangles` with one group; same keywords); unbatched fields."""
+    q = jnp.asarray(q)
+    mask = jnp.ones(q.shape[0], bool) if mask is None else jnp.asarray(mask, bool)
+    rect = footprint_rectangles(q, jnp.where(mask, 0, -1), 1, **search)
+    return jax.tree.map(lambda x: x[0], rect)
+
+
+def gravity_boxes(
+    points: Float[ArrayLike, "N 3"],
+    labels: Int[ArrayLike, " N"],
+    n_labels: int,
+    coefficients: Float[ArrayLike, " 4"],
+    cameras: Float[ArrayLike, "K 3"] | Float[ArrayLike, " 3"],
+    extents: Float[ArrayLike, " 3"] | None = None,
+    *,
+    criterion: str = "perimeter",
+) -> tuple[OrientedBox, Bool[Array, " C"]]:
+    """A gravity-aligned box for each label `0..n_labels-1` (module docstring).
+
+    **Arguments:**
+
+    - `points`: `float[N, 3]`, in any frame (metres); `labels`: `int[N]` (`-1` none).
+    - `n_labels`: static number of box slots `C`.
+    - `coefficients`: `float[4]`, the supporting plane `(n, d)` in the points' frame (`n` need
+      not be unit).
+    - `cameras`: `float[K, 3]` (or `float[3]`), camera centres in the points' frame.
+    - `extents`: optional `float[3]` `(L, W, H)` known class extents (metres); `None` fits the
+      extents to the points.
+    - `criterion`: static, the footprint rectangle's objective, `"perimeter"` or `"area"`.
+
+    **Returns:** `(boxes, valid)`: `OrientedBox` with leading axis `C` (axes: footprint long
+    side, short side, up) and `bool[C]`; invalid slots are zero boxes.
+    """
+    points = jnp.asarray(points)
+    dtype = points.dtype
+    labels = jnp.asarray(labels)
+    coefficients = jnp.asarray(coefficients, dtype)
+    cameras = jnp.atleast_2d(jnp.asarray(cameras, dtype))
+    norm = jnp.linalg.norm(coefficients[:3])
+    coefficients = eqx.error_if(
+        coefficients,
+        ~jnp.all(jnp.isfinite(coefficients)) | ~(norm > 0),
+        "gravity_boxes: the plane coefficients must be finite with a nonzero normal",
+    )
+    cameras = eqx.error_if(
+        cameras, ~jnp.all(jnp.isfinite(cameras)), "gravity_boxes: non-finite camera centre"
+    )
+    n = coefficients[:3] / norm
+    d = coefficients[3] / norm
+    sigma = jnp.where(jnp.mean(cameras @ n + d) < 0, -1, 1).astype(dtype)
+    up, d_up = sigma * n, sigma * d
+    e1, e2 = plane_basis(up)
+
+    ok = (labels >= 0) & (labels < n_labels) & jnp.all(jnp.isfinite(points), axis=1)
+    seg = jnp.where(ok, labels, n_labels)
+    pts = jnp.where(ok[:, None], points, 0)
+    w = ok.astype(dtype)
+    count = jax.ops.segment_sum(w, seg, n_labels + 1)[:n_labels]
+    has = count > 0
+    mean = jax.ops.segment_sum(pts, seg, n_labels + 1)[:n_labels]
+    mean = mean / jnp.where(has, count, 1)[:, None]
+    m = mean - (mean @ up + d_up)[:, None] * up[None, :]  # the mean's foot on the plane
+    own = jnp.clip(seg, 0, n_labels - 1)
+    rel = pts - m[own]
+    q = jnp.stack([rel @ e1, rel @ e2], axis=1)
+    heights = rel @ up  # m lies on the plane, so this is h(p)
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
+    top = jax.ops.segment_max(jnp.where(ok, heights, -big), seg, n_labels + 1)[:n_labels]
+    top = jnp.where(has, top, 0)
+
+    rect = footprint_rectangles(q, jnp.where(ok, labels, -1), n_labels, criterion=criterion)
+    cos, sin = jnp.cos(rect.angle), jnp.sin(rect.angle)
+    a1 = cos[:, None] * e1[None, :] + sin[:, None] * e2[None, :]  # (C, 3)
+    a2 = -sin[:, None] * e1[None, :] + cos[:, None] * e2[None, :]
+    long_first = rect.extent[:, 0] >= rect.extent[:, 1]
+    # the longer side first; (a_2, -a_1, u) keeps the frame right-handed
+    ax1 = jnp.where(long_first[:, None], a1, a2)
+    ax2 = jnp.where(long_first[:, None], a2, -a1)
+    span = jnp.where(long_first[:, None], rect.extent, rect.extent[:, ::-1])  # (C, 2)
+    centre2 = (
+        rect.center[:, 0:1] * e1[None, :] + rect.center[:, 1:2] * e2[None, :]
+    )  # (C, 3), from m
+
+    eps = jnp.finfo(dtype).eps
+    size = jnp.max(rect.extent, axis=1)
+    scale = size + jnp.linalg.norm(mean, axis=1) + jnp.abs(d_up)
+    tol = 1024 * eps * scale
+    valid = has & (top > tol) & (jnp.min(rect.extent, axis=1) > tol) & (size > tol)
+
+    if extents is None:
+        ext = jnp.concatenate([span, top[:, None]], axis=1)
+        centre = m + centre2 + up[None, :] * (top / 2)[:, None]
+    else:
+        extents = jnp.asarray(extents, dtype)
+        extents = eqx.error_if(
+            extents,
+            ~jnp.all(jnp.isfinite(extents) & (extents > 0)),
+            "gravity_boxes: class extents must be finite and positive",
+        )
+        horiz = jnp.stack(
+            [jnp.maximum(extents[0], extents[1]), jnp.minimum(extents[0], extents[1])]
+        )
+        axes2 = jnp.stack([ax1, ax2], axis=1)  # (C, 2, 3)
+        # camera coordinates along each axis, relative to the rectangle's centre
+        cam = (
+            jnp.einsum("kj,caj->cka", cameras, axes2)
+            - jnp.einsum("cj,caj->ca", m + centre2, axes2)[:, None, :]
+        )  # (C, K, 2)
+        half = span / 2
+        seen_lo = jnp.any(cam < -half[:, None, :], axis=1)
+        seen_hi = jnp.any(cam > half[:, None, :], axis=1)
+        offset = jnp.where(
+            seen_lo & ~seen_hi,
+            -half + horiz[None, :] / 2,
+            jnp.where(seen_hi & ~seen_lo, half - horiz[None, :] / 2, 0),
+        )  # (C, 2)
+        ext = jnp.concatenate(
+            [jnp.broadcast_to(horiz, span.shape), jnp.broadcast_to(extents[2], top.shape)[:, None]],
+            axis=1,
+        )
+        centre = (
+            m + centre2 + jnp.einsum("ca,caj->cj", offset, axes2) + up[None, :] * (extents[2] / 2)
+        )
+    rotation = jnp.stack([ax1, ax2, jnp.broadcast_to(up, ax1.shape)], axis=2)
+    box = OrientedBox(
+        center=jnp.where(valid[:, None], centre, 0),
+        rotation=jnp.where(valid[:, None, None], rotation, jnp.eye(3, dtype=dtype)),
+        extent=jnp.where(valid[:, None], ext, 0),
+    )
+    return box, valid
