@@ -47,9 +47,13 @@ THESIS_ANGLE = {"ICP": [0.06, 0.16, 0.06, 0.06, 0.06], "System 1": [0.0, 0.02, 0
 
 
 def system1_config(
-    T_base_cam: np.ndarray, dims=(0.6, 0.2, 0.2), hue=(100.0, 160.0), capacity: int = 16384
+    T_base_cam: np.ndarray,
+    dims=(0.6, 0.2, 0.2),
+    hue=(100.0, 160.0),
+    capacity: int = System1Config.capacity,
 ) -> System1Config:
-    """System 1's settings for the simulated D435 frames (green bricks by default)."""
+    """System 1's settings for the simulated D435 frames (green bricks by default; the
+    default voxel capacity holds a whole 640x480 frame)."""
     return System1Config(
         z_limit=4.0,
         use_hue=True,

@@ -1,10 +1,23 @@
 """Table 5.4: PCA eigenvalue ratio of a brick face against its squared length-to-height ratio.
 
 Section 5.3.1.2's three piles of green (0.6 m), blue (1.2 m) and orange (1.8 m) bricks
-(`scenes.coloured_piles`), each seen from three viewpoints. System 1 (with the pile's colour
-and brick size) selects a surface per view; for a uniform L x H rectangle the variances along
-its axes are `L^2 / 12` and `H^2 / 12`, so `lambda_1 / lambda_2 = (L / H)^2` (9, 36 and 81 for
-the bricks' long faces). The thesis reports its ratios within 10 % of that over nine tests.
+(`scenes.coloured_piles`), each seen from three viewpoints. For a uniform L x H rectangle the
+variances along its axes are `L^2 / 12` and `H^2 / 12`, so `lambda_1 / lambda_2 = (L / H)^2`
+(9, 36 and 81 for the bricks' long faces). The thesis reports its ratios within 10 % of that
+over nine tests, on the long faces of the bricks.
+
+Two protocols, both with System 1 run with the pile's colour and brick size:
+
+- **Fully visible long face** (the thesis' setting): among System 1's surfaces in the view
+  that pass its rectangle test, the best-scored one that lies on a long (L x H) face which
+  the render shows whole. "Whole" is decided from the exact render for this selection only
+  (`visible_faces`): every sample of a grid on the face, 1 cm in from its edges, projects to
+  a pixel that shows this brick at the sample's depth (within 1 cm). The ratio is compared
+  with the model's `(L / H)^2`.
+- **System 1's own choice** (no ground truth): the best surface under the complete-face
+  rectangle test, and, separately, surfaces that pass only the partial-occlusion test (one
+  edge matches a model edge, the other is short, `Surfaces.partial`): their ratio is compared
+  with `(w / h)^2` of their visible extents, the rectangle that is actually seen.
 """
 
 from __future__ import annotations
@@ -24,59 +37,147 @@ HUES = {0: (100.0, 160.0), 1: (200.0, 250.0), 2: (15.0, 45.0)}  # green, blue, o
 NAMES = ("green", "blue", "orange")
 
 
+def visible_faces(exact: dict, K: np.ndarray, centre, R, extent, brick: int, inset=0.01):
+    """The share of each of the brick's six faces that the exact render shows (camera frame).
+
+    **Arguments:** `exact` (the render: `depth`, `valid`, `object` images), `K` (3x3
+    intrinsics), the brick's `centre` (3,), rotation `R` (3x3, columns its axes) and `extent`
+    (3,), its object index `brick`, `inset` (m, the sample grid's margin from the edges).
+
+    **Returns:** `float[3, 2]`: for axis `k` and side `s` (`-1`, `+1`), the share of grid
+    samples on the face `s R[:, k]` that a pixel shows as this brick at the sample's depth
+    (within 1 cm); 0 for faces turned away from the camera.
+    """
+    depth, valid, obj = (np.asarray(exact[k]) for k in ("depth", "valid", "object"))
+    h, w = depth.shape
+    obj = obj.reshape(h, w)
+    out = np.zeros((3, 2))
+    for k in range(3):
+        u, v = [j for j in range(3) if j != k]
+        gu = np.linspace(-extent[u] / 2 + inset, extent[u] / 2 - inset, 24)
+        gv = np.linspace(-extent[v] / 2 + inset, extent[v] / 2 - inset, 8)
+        a, b = (x.ravel() for x in np.meshgrid(gu, gv))
+        for s, side in enumerate((-1.0, 1.0)):
+            n = side * R[:, k]
+            face = centre + n * extent[k] / 2
+            if n @ face >= 0:  # turned away from the camera at the origin
+                continue
+            p = face + a[:, None] * R[:, u] + b[:, None] * R[:, v]
+            col = np.round(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(int)
+            row = np.round(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(int)
+            inside = (col >= 0) & (col < w) & (row >= 0) & (row < h) & (p[:, 2] > 0)
+            r, c = np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)
+            seen = inside & valid[r, c] & (obj[r, c] == brick)
+            seen &= np.abs(depth[r, c] - p[:, 2]) <= 0.01
+            out[k, s] = seen.mean()
+    return out
+
+
+def _face_of(normal, R):
+    """The brick axis closest to a surface normal (sign-free)."""
+    return int(np.argmax(np.abs(R.T @ normal)))
+
+
 def run(quick: bool, out: Path) -> list[Row]:
     h, w = SIZE[quick]
     sc = coloured_piles(height=h, width=w, per_pile=3)
     q = ps.settled_qpos(out, sc, 20)
-    rows, errors = [], []
+    rows, full_err, own_err, part_err = [], [], [], []
+    extents = np.asarray(sc.model.extents)
     for pile in range(3):
         dims = tuple(float(x) for x in BRICK_EXTENTS[pile])
+        L, H = dims[0], dims[2]
+        expected = (L / H) ** 2
         for view in range(3):
             index = 3 * pile + view
             exact = ps.exact_frame(out, sc, q, index, "exact")
             (cloud,), _ = ps.noisy_clouds(sc, exact, index, 1, seed=300 + index)
             T_bc = ps.base_from_camera(np.asarray(sc.cameras.T_world_cam[index]))
-            cfg = system1_config(T_bc, dims=dims, hue=HUES[pile], capacity=16384)
+            cfg = system1_config(T_bc, dims=dims, hue=HUES[pile])
             frame = detect_surfaces(cloud, cfg)
-            label = f"{NAMES[pile]} pile, view {view + 1}"
-            if not bool(frame.best.found):
-                rows.append(Row("5.4", label, "within 10 %", "no rectangle found", ""))
-                continue
-            i = int(frame.best.index)
-            lam = np.asarray(frame.surfaces.frames.eigenvalues)[i]
-            wd, ht = float(frame.best.width), float(frame.best.height)
-            # which face was matched: the long face L x H unless the surface is an end face
-            faces = [(dims[0], dims[2]), (dims[1], dims[2])]
-            L, H = min(faces, key=lambda f: abs(f[0] - wd) + abs(f[1] - ht))
-            expected = (L / H) ** 2
-            ratio = lam[0] / lam[1]
-            err = abs(ratio - expected) / expected
-            errors.append(err)
+            K = np.asarray(sc.cameras.K[index], np.float64)
             centres, rots = ps.objects_in_camera(sc, q, index)
-            g = ground_truth_brick(
-                np.asarray(frame.best.centroid, np.float64),
-                centres,
-                rots,
-                np.asarray(sc.model.extents),
-            )
-            rows.append(
-                Row(
-                    "5.4",
-                    f"{label}: lambda1/lambda2 vs (L/H)^2",
-                    "within 10 %",
-                    f"{ratio:.1f} vs {expected:.0f} ({100 * err:.0f} %)",
-                    f"face {wd:.2f} x {ht:.2f} m of brick {g}",
+            s = frame.surfaces
+            lam = np.asarray(s.frames.eigenvalues)
+            axes = np.asarray(s.frames.axes)
+            face_c = np.asarray(s.centre, np.float64)
+            score = np.asarray(s.scores)[:, 3]
+            label = f"{NAMES[pile]} pile, view {view + 1}"
+            # protocol 1: the best System 1 rectangle on a fully visible long face
+            best, best_score, why = None, -np.inf, ""
+            for i in np.nonzero(np.asarray(s.is_rectangle))[0]:
+                g = ground_truth_brick(face_c[i], centres, rots, extents)
+                k = _face_of(axes[i, :, 2], rots[g])
+                if np.isclose(extents[g][k], L):  # an end face (H x H), not L x H
+                    continue
+                side = int(rots[g][:, k] @ (face_c[i] - centres[g]) > 0)
+                share = visible_faces(exact, K, centres[g], rots[g], extents[g], g)[k, side]
+                if share >= 0.99 and score[i] > best_score:
+                    best, best_score, why = i, score[i], f"brick {g}, {100 * share:.0f} % seen"
+            if best is None:
+                rows.append(
+                    Row(
+                        "5.4",
+                        f"{label}: fully visible long face",
+                        "within 10 %",
+                        "no System 1 rectangle on a fully visible long face",
+                        "",
+                    )
                 )
-            )
-    if errors:
-        within = int(np.sum(np.asarray(errors) <= 0.10))
+            else:
+                ratio = lam[best, 0] / lam[best, 1]
+                err = abs(ratio - expected) / expected
+                full_err.append(err)
+                rows.append(
+                    Row(
+                        "5.4",
+                        f"{label}: lambda1/lambda2 vs (L/H)^2, fully visible long face",
+                        "within 10 %",
+                        f"{ratio:.1f} vs {expected:.0f} ({100 * err:.0f} %)",
+                        f"face {float(s.width[best]):.2f} x {float(s.height[best]):.2f} m, {why}",
+                    )
+                )
+            # protocol 2: System 1's own choice, against the model face it matched
+            if bool(frame.best.found):
+                i = int(frame.best.index)
+                wd, ht = float(frame.best.width), float(frame.best.height)
+                faces = [(dims[0], dims[2]), (dims[1], dims[2])]
+                a, b = min(faces, key=lambda f: abs(f[0] - wd) + abs(f[1] - ht))
+                own_err.append(abs(lam[i, 0] / lam[i, 1] - (a / b) ** 2) / (a / b) ** 2)
+            # partial-occlusion test: the visible rectangle's own ratio
+            for i in np.nonzero(np.asarray(s.partial))[0]:
+                wd, ht = float(s.width[i]), float(s.height[i])
+                part_err.append(abs(lam[i, 0] / lam[i, 1] - (wd / ht) ** 2) / (wd / ht) ** 2)
+    if full_err:
         rows.append(
             Row(
                 "5.4",
-                "tests within 10 % of (L/H)^2",
+                "tests within 10 % of (L/H)^2, fully visible long faces",
                 "9 of 9",
-                f"{within} of {len(errors)}",
-                f"median error {100 * np.median(errors):.0f} %; partly hidden faces shorten L",
+                f"{int(np.sum(np.asarray(full_err) <= 0.10))} of {len(full_err)}",
+                f"median error {100 * np.median(full_err):.0f} %; visibility from the render "
+                "(selection only)",
             )
         )
+    if own_err:
+        rows.append(
+            Row(
+                "5.4",
+                "System 1's best surface within 10 % of its model face's ratio",
+                "",
+                f"{int(np.sum(np.asarray(own_err) <= 0.10))} of {len(own_err)}",
+                f"median error {100 * np.median(own_err):.0f} %; no ground truth (end faces "
+                "count against (W/H)^2 = 1)",
+            )
+        )
+    rows.append(
+        Row(
+            "5.4",
+            "partly hidden faces (partial-occlusion test): within 10 % of (w/h)^2 visible",
+            "",
+            f"{int(np.sum(np.asarray(part_err) <= 0.10))} of {len(part_err)}",
+            "w, h: the surface's visible extents; such a face is not a (L/H)^2 test"
+            + (f"; median error {100 * np.median(part_err):.0f} %" if part_err else ""),
+        )
+    )
     return rows
