@@ -9,13 +9,14 @@ Two grid conventions:
 - `grid="open3d"` (Open3D's `voxel_down_sample`): the voxel is `floor((p - (min_p - leaf/2)) /
   leaf)` in the points' dtype (Open3D works in float64: enable x64 to match it exactly).
 
-The occupied voxels are found with a hash table (open addressing, linear probing; each round
-the unplaced points claim free slots by a scatter-min, a few rounds in all), so no sort of the
-`N` input points is needed (XLA's CPU sort of 3e5 keys costs as much as Open3D's whole voxel
+The occupied voxels are found with a hash table (open addressing, Fibonacci hashing, linear
+probing done in parallel: each round the unplaced points claim free slots by a scatter-min;
+rounds go on until every point is placed or the table is full), so no sort of the `N` input
+points is needed (XLA's CPU sort of 3e5 keys costs as much as Open3D's whole voxel
 grid); only the occupied voxels' keys are sorted, to emit them in PCL's order. Centroids and
 mean colours are scatter-adds. Everything has static shapes: the output has `capacity` slots
-(by default as many as the input); when more voxels are occupied, `overflow` is set and an
-unspecified subset of them is kept.
+(by default as many as the input); `overflow` is set exactly when more voxels (with at least
+`min_points` points) are occupied, and then an unspecified subset of them is kept.
 """
 
 from __future__ import annotations
@@ -95,17 +96,45 @@ def voxel_keys(
     return jnp.where(valid, key, big), too_big
 
 
-def _hash_slots(key, valid, table_size: int, max_rounds: int = 64):
-    """Open addressing: a table slot for each distinct key (linear probing; each round the
-    unplaced points claim free slots with a scatter-min and move on if another key won).
-    Points still unplaced after `max_rounds` (a full table) come back with `placed = False`."""
-    mask = jnp.uint32(table_size - 1)
+def _home_slots(key, bits: int):
+    """Each key's home slot in a table of `2**bits`: multiplicative (Fibonacci) hashing,
+    `h(k) = (k * A mod 2**w) >> (w - bits)` with `A = floor(2**w / phi)` odd, `w` the key's
+    width (32, or 64 under x64), keeping the HIGH bits of the product.
+
+    The high bits depend on every bit of the key; the keys here are lattice indices
+    `i + nx * (j + ny * k)`, and for arithmetic progressions of keys the golden ratio spreads
+    the slots near-uniformly (three-distance theorem), so probe runs stay short. (The low bits
+    of a product depend only on the key's low bits: keys equal modulo a power of two collide.)
+    """
+    if key.dtype == jnp.int64:
+        h = key.astype(jnp.uint64) * jnp.uint64(0x9E3779B97F4A7C15)
+        return (h >> jnp.uint64(64 - bits)).astype(jnp.int32)
+    h = key.astype(jnp.uint32) * jnp.uint32(0x9E3779B1)
+    return (h >> jnp.uint32(32 - bits)).astype(jnp.int32)
+
+
+def _hash_slots(key, valid, table_size: int):
+    """Open addressing: a table slot for each distinct valid key.
+
+    Linear probing done in parallel: each round, every unplaced point looks at its current
+    slot; points at an empty slot claim it (a scatter-min: the smallest key wins), points
+    whose slot holds their key are placed, the others step to the next slot. A key's probe
+    sequence is the same for all its points, so they are placed together. The loop ends when
+    every point is placed or the table is full: a non-full table always has a free slot
+    within `table_size` steps, so no key is dropped while there is room.
+
+    **Arguments:** `key` (`int[N]`, distinct values other than the dtype's maximum),
+    `valid` (`bool[N]`), `table_size` (static power of two).
+
+    **Returns:** `(table, slot, placed)`: `table` `int[T]` (the key in each slot, the dtype's
+    maximum where empty), `slot` `int32[N]`, `placed` `bool[N]` (false only for invalid
+    points, or when more than `table_size` distinct keys were given).
+    """
+    bits = table_size.bit_length() - 1
     empty = jnp.iinfo(key.dtype).max
-    h = (key.astype(jnp.uint32) * jnp.uint32(2654435761)) >> jnp.uint32(7)
-    slot = (h & mask).astype(jnp.int32)
 
     def body(state):
-        table, slot, todo, it = state
+        table, slot, todo, filled, it = state
         owner = table[slot]
         claim = todo & (owner == empty)
         claims = (
@@ -113,16 +142,21 @@ def _hash_slots(key, valid, table_size: int, max_rounds: int = 64):
             .at[jnp.where(claim, slot, table_size)]
             .min(key, mode="drop")
         )
-        table = jnp.where(table == empty, claims, table)
+        new = (table == empty) & (claims != empty)
+        table = jnp.where(new, claims, table)
+        filled = filled + jnp.sum(new, dtype=jnp.int32)
         owner = table[slot]
         todo = todo & (owner != key)
         slot = jnp.where(todo, (slot + 1) & (table_size - 1), slot)
-        return table, slot, todo, it + 1
+        return table, slot, todo, filled, it + 1
+
+    def cond(state):
+        _, _, todo, filled, it = state
+        return jnp.any(todo) & (filled < table_size) & (it <= table_size)
 
     table0 = jnp.full((table_size,), empty, key.dtype)
-    table, slot, todo, _ = lax.while_loop(
-        lambda s: jnp.any(s[2]) & (s[3] < max_rounds), body, (table0, slot, valid, 0)
-    )
+    state = (table0, _home_slots(key, bits), valid, jnp.int32(0), jnp.int32(0))
+    table, slot, todo, _, _ = lax.while_loop(cond, body, state)
     return table, slot, valid & ~todo
 
 
@@ -131,8 +165,11 @@ def _voxel_downsample(cloud: Cloud, leaf, capacity: int, grid: str, min_points: 
     n = cloud.capacity
     key, too_big = voxel_keys(cloud.points, cloud.valid, leaf, grid)
     big = jnp.iinfo(key.dtype).max
-    # a table for twice the output capacity: load factor <= 1/2 unless the capacity overflows
-    table_size = 1 << max(10, (2 * min(capacity, n) - 1).bit_length())
+    # a table for at least twice the possible kept voxels (load factor <= 1/2 unless the
+    # capacity overflows); with `min_points > 1` any number of sparse voxels may be dropped
+    # later, so the table must hold every occupied voxel: size it for all N points
+    room = min(capacity, n) if min_points == 1 else n
+    table_size = 1 << max(10, (2 * room - 1).bit_length())
     table, slot, placed = _hash_slots(key, cloud.valid, table_size)
     ones = placed.astype(jnp.int32)
     per_slot = (
@@ -170,7 +207,8 @@ def _voxel_downsample(cloud: Cloud, leaf, capacity: int, grid: str, min_points: 
     got = counts > 0
     points = jnp.stack([mean(cloud.points[:, a]) for a in range(3)], axis=1)
     colors = jnp.stack([mean(cloud.colors[:, a]) for a in range(3)], axis=1)
-    unplaced = jnp.any(cloud.valid & ~placed)  # the table filled up: capacity overflowed
+    # points left unplaced: more distinct voxels than table slots (>= 2 capacity)
+    unplaced = jnp.any(cloud.valid & ~placed)
     out = Cloud(
         points=points,
         valid=got,

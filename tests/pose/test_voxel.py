@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from pose.cloud import make_cloud
-from pose.voxel import voxel_downsample
+from pose.voxel import _hash_slots, voxel_downsample, voxel_keys
 
 o3d = pytest.importorskip("open3d")
 
@@ -98,3 +101,89 @@ def test_empty_and_bad_input():
     huge = make_cloud(np.array([[0.0, 0, 0], [1e4, 1e4, 1e4]], np.float32))
     with pytest.raises(Exception, match="leaf size is too small"):
         jax.block_until_ready(voxel_downsample(huge, 1e-3))
+
+
+def assert_equals_pcl_oracle(out, points, leaf):
+    centroids, counts = pcl_voxel_oracle(points, leaf)
+    n = int(out.n_voxels)
+    assert n == len(counts) == int(np.asarray(out.cloud.valid).sum())
+    assert not bool(out.cloud.overflow)
+    np.testing.assert_array_equal(np.asarray(out.counts)[:n], counts)
+    np.testing.assert_allclose(np.asarray(out.cloud.points)[:n], centroids, atol=2e-6)
+
+
+def dense_rows(nx: int, m: int, rows: int, per_voxel: int, leaf: float, seed: int = 0):
+    """`per_voxel` jittered points in each voxel of an `m x rows` patch of a plane, and one
+    point at `x = nx - 1/2` voxels that makes the grid `nx` voxels wide (keys `i + nx j`)."""
+    rng = np.random.default_rng(seed)
+    i, j = np.meshgrid(np.arange(m), np.arange(rows), indexing="ij")
+    centre = np.stack([i.ravel() + 0.5, j.ravel() + 0.5, np.full(i.size, 0.5)], 1)
+    p = np.repeat(centre, per_voxel, 0)
+    p = p + rng.uniform(-0.4, 0.4, p.shape)
+    return (np.vstack([p, [[nx - 0.5, 0.5, 0.5]]]) * leaf).astype(np.float32)
+
+
+@pytest.mark.parametrize("capacity", [60000, 65536])
+def test_dense_rows_keep_every_voxel(capacity):
+    # 300k points in 50 001 voxels, a table of 2**17 slots (load 0.38). With rows of 2455
+    # voxels, a hash taking a product's low bits sends row j + 1 within a slot of row j, so
+    # 100 rows pile into runs of about 100 slots: more probe rounds than a fixed cap allowed
+    pts = dense_rows(nx=2455, m=500, rows=100, per_voxel=6, leaf=0.01)
+    out = voxel_downsample(make_cloud(pts), 0.01, capacity=capacity)
+    assert_equals_pcl_oracle(out, pts, 0.01)
+
+
+def test_real_scan_fine_grid_keeps_every_voxel(learn0_finite):
+    # 46 669 voxels of mOSD learn0 at 4.5 mm, capacity 60 000: no voxel lost, no overflow
+    out = voxel_downsample(make_cloud(learn0_finite), 0.0045, capacity=60000)
+    assert_equals_pcl_oracle(out, learn0_finite, 0.0045)
+
+
+def test_hash_places_every_key_while_the_table_has_room():
+    rng = np.random.default_rng(1)
+    for n_keys in (1000, 1024, 1100):  # load 0.98, a full table, more keys than slots
+        keys = rng.choice(2**30, n_keys, replace=False).astype(np.int32)
+        key = jnp.asarray(np.repeat(keys, 3))
+        table, slot, placed = _hash_slots(key, jnp.ones(key.shape, bool), 1024)
+        table, slot, placed = map(np.asarray, (table, slot, placed))
+        assert placed.sum() == 3 * min(n_keys, 1024)
+        np.testing.assert_array_equal(table[slot[placed]], np.asarray(key)[placed])
+        stored = table[table != np.iinfo(np.int32).max]
+        assert len(stored) == len(np.unique(stored)) == min(n_keys, 1024)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    cells=st.lists(st.tuples(*(st.integers(0, 40) for _ in range(3))), min_size=1, max_size=300),
+    stride=st.tuples(*(st.integers(1, 3000) for _ in range(3))),
+    leaf=st.sampled_from([0.003, 0.01, 0.05]),
+    capacity=st.sampled_from([128, 512]),
+    min_points=st.sampled_from([1, 2]),
+    seed=st.integers(0, 2**16),
+)
+def test_counts_equal_numpy_unique(cells, stride, leaf, capacity, min_points, seed):
+    # points in lattice cells `c * stride` (wide, sparse grids: large, structured keys),
+    # jittered inside their voxel; 300 slots, the rest invalid (one compiled shape)
+    rng = np.random.default_rng(seed)
+    c = np.asarray(cells, np.float64) * np.asarray(stride)
+    c = c[rng.integers(0, len(c), 300)]
+    pts = np.full((300, 3), np.nan, np.float32)
+    n = int(rng.integers(1, 301))
+    pts[:n] = ((c[:n] + rng.uniform(0.1, 0.9, (n, 3))) * leaf).astype(np.float32)
+    finite = pts[:n]
+    cloud = make_cloud(pts)
+    key, too_big = voxel_keys(cloud.points, cloud.valid, leaf)
+    if bool(too_big):
+        return
+    _, counts = np.unique(np.asarray(key)[:n], return_counts=True)
+    kept = counts[counts >= min_points]
+    out = voxel_downsample(cloud, leaf, capacity=capacity, min_points=min_points)
+    if len(kept) <= capacity:
+        assert int(out.n_voxels) == len(kept)
+        assert not bool(out.cloud.overflow)
+        np.testing.assert_array_equal(np.asarray(out.counts)[: len(kept)], kept)
+        assert (np.asarray(out.index) >= 0).sum() == kept.sum()
+    else:
+        assert bool(out.cloud.overflow)
+    oracle_counts = pcl_voxel_oracle(finite, leaf)[1]  # keys independent of voxel_keys
+    np.testing.assert_array_equal(kept, oracle_counts[oracle_counts >= min_points])
