@@ -66,14 +66,16 @@ class System1Config(eqx.Module):
     `smoothness` (rad), `curvature_threshold`, `min_segment_size`. Surfaces:
     `min_surface_points` (eq. 5.19's `N_th`), `dims` (the model's three edge lengths, m),
     `rect_tolerance` (relative), `extents` (`"box"`: a surface's edge lengths are the
-    extents `max - min` of its points along its PCA x and y axes and its face centre is the
+    extents `max - min` of its points along its in-plane axes, the PCA x and y turned about
+    z by the one of `box_angles` angles in `[-pi/4, pi/4]` that gives the least-area box
+    (PCA leaves the in-plane axes of a square face arbitrary), and its face centre is the
     centre of that box; `"symmetric"`: eq. 5.20's `w = 2 max|x|`, `h = 2 max|y|` about the
-    PCA mean, which is then the face centre). Scores (eq. 5.22): `d0, d_scale, a0, a_scale,
-    n0, n_scale`, `score_range` (`"unit"`: each sigmoid mapped affinely from `(-1, 1)` to
-    `(0, 1)` before the product, eq. 5.23; `"signed"`: eq. 5.22 as printed), `T_base_cam`
-    (camera-to-base 4x4). Capacities: `capacity` (voxel slots; the default holds a full
-    640x480 frame at 1 cm voxels), `max_segments`, `max_iterations` (label-propagation
-    rounds), `max_candidates`.
+    PCA mean along the PCA axes, the mean being the face centre). Scores (eq. 5.22):
+    `d0, d_scale, a0, a_scale, n0, n_scale`, `score_range` (`"unit"`: each sigmoid mapped
+    affinely from `(-1, 1)` to `(0, 1)` before the product, eq. 5.23; `"signed"`: eq. 5.22
+    as printed), `T_base_cam` (camera-to-base 4x4). Capacities: `capacity` (voxel slots;
+    the default holds a full 640x480 frame at 1 cm voxels), `max_segments`, `max_iterations`
+    (label-propagation rounds), `max_candidates`.
     """
 
     leaf: float = 0.01
@@ -88,7 +90,7 @@ class System1Config(eqx.Module):
     curvature_threshold: float = 0.05
     min_surface_points: int = 100
     dims: tuple[float, float, float] = (0.6, 0.2, 0.2)
-    rect_tolerance: float = 0.25
+    rect_tolerance: float = 0.1
     d0: float = 0.3
     d_scale: float = 3.0
     a0: float = 0.0
@@ -100,6 +102,7 @@ class System1Config(eqx.Module):
     n_neighbours: int = eqx.field(static=True, default=30)
     neighbours: str = eqx.field(static=True, default="knn")
     extents: str = eqx.field(static=True, default="box")
+    box_angles: int = eqx.field(static=True, default=45)
     score_range: str = eqx.field(static=True, default="unit")
     min_segment_size: int = eqx.field(static=True, default=50)
     capacity: int = eqx.field(static=True, default=131072)
@@ -192,33 +195,64 @@ def _model_faces(dims):
     return faces, depth
 
 
-def _extents(points, labels, frames: PCAFrame, c: int, mode: str):
-    """Per surface: `lower`, `upper` (`(C, 2)`), `width`, `height` and the face centre offset
-    `(C, 2)` along the PCA x and y axes from the mean."""
+def _extents(points, labels, frames: PCAFrame, c: int, mode: str, n_angles: int):
+    """Per surface: the frame (its in-plane axes turned to the least-area box in `"box"`
+    mode), `lower`, `upper` (`(C, 2)`), `width`, `height`, and the face centre's offset
+    `(C, 2)` along the frame's x and y from the PCA mean."""
     inside = labels >= 0
     seg = jnp.where(inside, labels, c)
     own = jnp.clip(seg, 0, c - 1)
     local = jnp.einsum("nij,ni->nj", frames.axes[own], points - frames.mean[own])[:, :2]
     big = jnp.asarray(jnp.inf, points.dtype)
-    lo = jax.ops.segment_min(jnp.where(inside[:, None], local, big), seg, c + 1)[:c]
-    hi = jax.ops.segment_max(jnp.where(inside[:, None], local, -big), seg, c + 1)[:c]
     some = (frames.count > 0)[:, None]
-    lo, hi = jnp.where(some, lo, 0), jnp.where(some, hi, 0)
-    if mode == "box":
-        size, offset = hi - lo, (lo + hi) / 2
-    elif mode == "symmetric":
+
+    def box(theta):
+        cs, sn = jnp.cos(theta), jnp.sin(theta)
+        u = jnp.stack([cs * local[:, 0] + sn * local[:, 1], cs * local[:, 1] - sn * local[:, 0]], 1)
+        lo = jax.ops.segment_min(jnp.where(inside[:, None], u, big), seg, c + 1)[:c]
+        hi = jax.ops.segment_max(jnp.where(inside[:, None], u, -big), seg, c + 1)[:c]
+        return jnp.where(some, lo, 0), jnp.where(some, hi, 0)
+
+    if mode == "symmetric":
         # eq. 5.20: twice the farthest point from the PCA mean, which is taken as the centre
+        lo, hi = box(jnp.asarray(0.0, points.dtype))
         size, offset = 2 * jnp.maximum(-lo, hi), jnp.zeros_like(lo)
-    else:
+        return frames, lo, hi, size[:, 0], size[:, 1], offset
+    if mode != "box":
         raise ValueError(f"extents must be 'box' or 'symmetric', got {mode!r}")
-    return lo, hi, size[:, 0], size[:, 1], offset
+    # the PCA axes of a near-square face are any pair in its plane: turn them (within
+    # +-pi/4, the PCA axes first so that ties keep them) to the least-area box, whose axes
+    # follow the edges
+    step = jnp.pi / 2 / n_angles
+    k = jnp.arange(n_angles)
+    theta = jnp.where(k % 2 == 1, 1, -1) * ((k + 1) // 2) * step
+    lo_a, hi_a = jax.lax.map(box, theta.astype(points.dtype))  # (A, C, 2)
+    area = jnp.prod(hi_a - lo_a, axis=-1)
+    pick = jnp.argmin(area, axis=0)
+    cols = jnp.arange(c)
+    lo, hi, t = lo_a[pick, cols], hi_a[pick, cols], theta[pick].astype(points.dtype)
+    cs, sn = jnp.cos(t)[:, None], jnp.sin(t)[:, None]
+    ax, ay, az = frames.axes[:, :, 0], frames.axes[:, :, 1], frames.axes[:, :, 2]
+    x, y = cs * ax + sn * ay, cs * ay - sn * ax
+    # x along the longer edge: a quarter turn about z when the box is taller than wide
+    tall = (hi[:, 1] - lo[:, 1]) > (hi[:, 0] - lo[:, 0])
+    x, y = jnp.where(tall[:, None], y, x), jnp.where(tall[:, None], -x, y)
+    lo, hi = (
+        jnp.where(tall[:, None], jnp.stack([lo[:, 1], -hi[:, 0]], 1), lo),
+        jnp.where(tall[:, None], jnp.stack([hi[:, 1], -lo[:, 0]], 1), hi),
+    )
+    frames = eqx.tree_at(lambda f: f.axes, frames, jnp.stack([x, y, az], axis=2))
+    size = hi - lo
+    return frames, lo, hi, size[:, 0], size[:, 1], (lo + hi) / 2
 
 
 def _surfaces(points, labels, config: System1Config) -> Surfaces:
     c = config.max_segments
     dtype = points.dtype
     frames = orient_towards(pca_per_label(points, labels, c), jnp.asarray([0.0, 0.0, 1.0]))
-    lo, hi, width, height, offset = _extents(points, labels, frames, c, config.extents)
+    frames, lo, hi, width, height, offset = _extents(
+        points, labels, frames, c, config.extents, config.box_angles
+    )
     centre = frames.mean + jnp.einsum("cij,cj->ci", frames.axes[:, :, :2], offset)
     faces, depths = _model_faces(jnp.asarray(config.dims, dtype))
     a, b = faces[None, :, 0], faces[None, :, 1]
