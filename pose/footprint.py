@@ -42,11 +42,14 @@ sees: a face is near if any camera sees it.
 **Masked results** (`valid = False`, box zeros, never NaN): a label with no point; non-finite
 points (ignored, as if unlabelled); a cluster whose highest point is not above the plane; a
 degenerate footprint (one point, or collinear points: the rectangle's shorter side below
-`1024 eps` times the footprint's scale). A non-unit-normalisable plane or non-finite plane or
+`(1024 eps + 8 delta) s`, `delta` the search's last angle spacing and `s` the footprint's
+size plus its distance from the origin). A non-unit-normalisable plane or non-finite plane or
 camera raises (`eqx.error_if`, also under `jit`).
 """
 
 from __future__ import annotations
+
+import math
 
 import equinox as eqx
 import jax
@@ -63,6 +66,14 @@ __all__ = [
     "footprint_rectangles",
     "plane_basis",
 ]
+
+
+_COARSE, _CANDIDATES, _SUBDIVISIONS, _LEVELS = 90, 4, 8, 5  # the search's default sizes
+
+
+def _final_spacing(coarse=_COARSE, subdivisions=_SUBDIVISIONS, levels=_LEVELS) -> float:
+    """The angle spacing (rad) of the search's last round."""
+    return math.pi / 2 / coarse / subdivisions**levels
 
 
 class FootprintRectangles(eqx.Module):
@@ -122,10 +133,10 @@ def footprint_rectangles(
     n_labels: int,
     *,
     criterion: str = "area",
-    coarse: int = 90,
-    candidates: int = 4,
-    subdivisions: int = 8,
-    levels: int = 5,
+    coarse: int = _COARSE,
+    candidates: int = _CANDIDATES,
+    subdivisions: int = _SUBDIVISIONS,
+    levels: int = _LEVELS,
 ) -> FootprintRectangles:
     """The minimum-area (or minimum-perimeter) enclosing rectangle of each group `labels == c`.
 
@@ -276,7 +287,9 @@ def gravity_boxes(
     eps = jnp.finfo(dtype).eps
     size = jnp.max(rect.extent, axis=1)
     scale = size + jnp.linalg.norm(mean, axis=1) + jnp.abs(d_up)
-    tol = 1024 * eps * scale
+    # a collinear footprint's thin side is its length times the angle's error, at most half
+    # the search's last spacing; float rounding adds a few eps of the coordinates' scale
+    tol = (1024 * eps + 8 * _final_spacing()) * scale
     valid = has & (top > tol) & (jnp.min(rect.extent, axis=1) > tol) & (size > tol)
 
     if extents is None:
