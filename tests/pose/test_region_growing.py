@@ -119,3 +119,21 @@ def test_agreement_metric():
     a = np.array([0, 0, 1, 1, -1])
     assert agreement(a, np.array([5, 5, 7, 7, -1])) == 1.0
     assert agreement(a, np.array([5, 5, 5, 5, -1])) == 0.6
+
+
+def test_converged_flag_reports_unfinished_growth():
+    # a chain 0 -> 1 -> ... -> 199 of equal normals: label propagation with pointer jumping
+    # needs about log2(200) rounds; one round leaves it unfinished and says so
+    n = 200
+    nbr = np.stack([np.arange(n), np.minimum(np.arange(n) + 1, n - 1)], 1)
+    normals = np.tile([0.0, 0.0, 1.0], (n, 1))
+    curvature = np.linspace(0.0, 0.01, n)
+    opts = dict(curvature_threshold=1.0, n_neighbours=2)
+    short = region_growing(nbr, normals, curvature, max_iterations=1, **opts)
+    assert not bool(short.converged)
+    full = region_growing(nbr, normals, curvature, max_iterations=64, **opts)
+    assert bool(full.converged)
+    np.testing.assert_array_equal(np.asarray(full.labels), np.zeros(n))
+    np.testing.assert_array_equal(
+        np.asarray(full.labels), region_growing_reference(nbr, normals, curvature, **opts)
+    )
