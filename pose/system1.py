@@ -2,11 +2,11 @@
 
 Per frame: z limit (eq. 5.16) -> hue filter (eq. 5.17) -> voxel grid -> normals (eq. 5.18) ->
 region growing (section 5.2.2.2) -> surfaces with at least `min_surface_points` points (eq.
-5.19) -> PCA per surface, its z axis turned away from the camera -> rectangle test on the edge
-lengths `w = 2 max|x|`, `h = 2 max|y|` in the surface's PCA frame against the model's faces
-(eq. 5.20) -> sigmoid scores and their product (eqs. 5.22-5.23) -> the best surface. Over
-frames: the centroids' mean (eq. 5.24) and the chordal L2 mean of the orientations (eqs.
-5.25-5.28, `pose.rotation_averaging`).
+5.19) -> PCA per surface, its z axis turned away from the camera -> edge lengths and face
+centre (eq. 5.20, or the extent box below) -> rectangle test against the model's faces ->
+sigmoid scores and their product (eqs. 5.22-5.23) -> the best surface, and the object centre
+half the model depth behind its face centre. Over frames: the mean of the positions (eq.
+5.24) and the chordal L2 mean of the orientations (eqs. 5.25-5.28, `pose.rotation_averaging`).
 
 Interpretations where the thesis leaves a choice (all options in `System1Config`):
 
@@ -14,15 +14,33 @@ Interpretations where the thesis leaves a choice (all options in `System1Config`
   first, so the fixed voxel capacity holds only surviving points. The results differ only in
   voxels straddling a filter boundary (whose centroid and mean colour mix kept and dropped
   points).
+- Edge lengths and face centre (`extents`): eq. 5.20 doubles the farthest distance from the
+  PCA mean, which equals the face's edges only when the mean is the face's centre. Camera
+  sampling is uneven over an oblique face (more points at its near end), which moves the
+  mean towards the near end and lengthens `2 max|x|`. The default `"box"` takes the extents
+  `max - min` of the points along the face's in-plane axes, and the centre of that box as
+  the face centre; the in-plane axes are the PCA axes turned to the least-area box, since PCA
+  leaves them arbitrary on a square face. `"symmetric"` is eq. 5.20 as printed.
+- Rectangle test: a surface matches a model face `(a, b)`, `a >= b`, when `|w - a| <= tol a`
+  and `|h - b| <= tol b` (the closest match wins). A partly hidden face is not a rectangle:
+  the centre of its visible part is not its centre, and nothing in one view says which end
+  is hidden. Surfaces with one matching edge and the other short are flagged `partial` and
+  left out of the selection.
 - Score inputs: `d` is the distance of the surface centroid from the origin of the robot's base
   (global) frame, `a` the angle between the surface normal and that frame's horizontal plane
-  (0 for a vertical face, pi/2 for a horizontal one), `ptc` the surface's point count. The
-  sigmoid constants are eq. 5.22's.
-- Rectangle test: a surface matches a model face `(a, b)`, `a >= b`, when `|w - a| <= tol a`
-  and `|h - b| <= tol b`; the face's depth (the model's third dimension) places the object
-  centre `D / 2` behind the surface along its z axis.
+  (0 for a vertical face, pi/2 for a horizontal one), `ptc` the surface's point count, with
+  eq. 5.22's constants. Eq. 5.22's sigmoid spans `(-1, 1)` while the text maps each
+  criterion to `[0, 1]`; with signed factors the product (eq. 5.23) ranks a surface poor in two
+  criteria (two negative factors) above one poor in one. `score_range="unit"` (default) maps
+  each to `(s + 1) / 2`, the logistic `1 / (1 + exp(6 (x0 - x) / scale))`; `"signed"` is eq.
+  5.22 as printed.
+- The object centre is the face centre plus `D / 2` along the surface's z axis, with `D` the
+  model dimension behind the matched face.
 - A rectangle's PCA frame is defined up to a half turn about its normal; frames are aligned
-  to the first frame's before averaging (eq. 5.28 needs rotations within pi/2 of each other).
+  to a reference frame's before averaging (eq. 5.28 needs rotations within pi/2 of each other).
+- Degraded results: a capacity overflow (voxels, neighbours, normals) or a region growing
+  that did not converge within `max_iterations` sets `degraded`; the answer is then computed
+  from an incomplete cloud or an unfinished segmentation and may be wrong although `found`.
 """
 
 from __future__ import annotations
@@ -107,7 +125,7 @@ class System1Config(eqx.Module):
     min_segment_size: int = eqx.field(static=True, default=50)
     capacity: int = eqx.field(static=True, default=131072)
     max_segments: int = eqx.field(static=True, default=64)
-    max_iterations: int = eqx.field(static=True, default=64)
+    max_iterations: int = eqx.field(static=True, default=256)
     max_candidates: int = eqx.field(static=True, default=256)
 
 
