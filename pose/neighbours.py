@@ -195,7 +195,8 @@ def _candidates(grid: Grid, queries: Float[Array, "Q 3"], max_candidates: int):
         offset = offset + length[:, r]
     total = offset
     ok = j < total[:, None]
-    return jnp.where(ok, pos, 0), ok, jnp.any(total > max_candidates)
+    pos, ok = _materialise((jnp.where(ok, pos, 0), ok))
+    return pos, ok, jnp.any(total > max_candidates)
 
 
 def _squared_distances(grid: Grid, queries, pos, ok):
@@ -261,18 +262,33 @@ def over_valid_points(grid: Grid, fn, fill, chunk: int | None):
     return lax.switch(index, [functools.partial(run, b) for b in sizes], grid)
 
 
-def _pack_sources(mask, width: int):
-    """Column of the `k`-th set entry of each row of `mask`, `k < width` (`C` if none)."""
-    cs = jnp.cumsum(mask, axis=1, dtype=jnp.int32)
-    k = jnp.arange(width, dtype=jnp.int32)
-    return jax.vmap(lambda c: jnp.searchsorted(c, k, side="right"))(cs)  # first index cs > k
+def _materialise(tree):
+    """`tree` computed once, on the CPU: XLA's CPU fusion otherwise recomputes a cheap but
+    wide producer (the candidate positions, the inside mask) inside each of its consumers,
+    several times over. Accelerators keep their fusions."""
+    if jax.default_backend() == "cpu":
+        return lax.optimization_barrier(tree)
+    return tree
 
 
-def _pack(src, values, fill):
-    """`values` picked at the columns `src` (from `_pack_sources`), `fill` past the end."""
-    c = values.shape[1]
-    picked = jnp.take_along_axis(values, jnp.minimum(src, c - 1), axis=1)
-    return jnp.where(src < c, picked, fill)
+def _pack_slots(mask, width: int):
+    """Flat destination `q * width + k` of the `k`-th set entry of each row of `mask` (`k <
+    width`), `Q * width` (dropped) for the others: the set entries packed in column order.
+
+    The running count is an associative scan (`log2 C` shifted adds): XLA's CPU `cumsum`
+    along a short row costs an order of magnitude more."""
+    q = mask.shape[0]
+    rank = lax.associative_scan(jnp.add, mask.astype(jnp.int32), axis=1) - 1
+    row = jnp.arange(q, dtype=jnp.int32)[:, None] * width
+    return jnp.where(mask & (rank < width), row + rank, q * width)
+
+
+def _pack(dest, values, fill, width: int):
+    """`values` (`(Q, C)`) scattered to the packed slots `dest` (from `_pack_slots`) of a
+    `(Q, width)` array, `fill` elsewhere."""
+    q = values.shape[0]
+    out = jnp.full((q * width,), fill, values.dtype)
+    return out.at[dest.ravel()].set(values.ravel(), mode="drop").reshape(q, width)
 
 
 def _check_static(name: str, value: int) -> int:
@@ -295,12 +311,12 @@ def _radius_block(grid, radius, max_neighbours, max_candidates, with_distance=Tr
     def block(q, qv):
         pos, ok, overflow = _candidates(grid, q, max_candidates)
         d2 = _squared_distances(grid, q, pos, ok)
-        inside = (d2 <= radius * radius) & qv[:, None]
+        inside = _materialise((d2 <= radius * radius) & qv[:, None])
         count = jnp.sum(inside, axis=1, dtype=jnp.int32)
-        src = _pack_sources(inside, max_neighbours)
-        index = _pack(src, grid.order[pos], -1)
+        dest = _pack_slots(inside, max_neighbours)
+        index = _pack(dest, grid.order[pos], -1, max_neighbours)
         if with_distance:
-            dist = _pack(src, jnp.sqrt(jnp.where(inside, d2, 0)), jnp.inf)
+            dist = _pack(dest, jnp.sqrt(jnp.where(inside, d2, 0)), jnp.inf, max_neighbours)
         else:
             dist = jnp.zeros(index.shape, q.dtype)
         over = (overflow & qv) | (count > max_neighbours)

@@ -116,9 +116,9 @@ def _home_slots(key, bits: int):
 def _hash_slots(key, valid, table_size: int):
     """Open addressing: a table slot for each distinct valid key.
 
-    Linear probing done in parallel: each round, every unplaced point looks at its current
-    slot; points at an empty slot claim it (a scatter-min: the smallest key wins), points
-    whose slot holds their key are placed, the others step to the next slot. A key's probe
+    Linear probing done in parallel: each round, every unplaced point bids for its current
+    slot (a scatter-min: the smallest key wins an empty slot); points whose slot then holds
+    their key are placed, the others step to the next slot. A key's probe
     sequence is the same for all its points, so they are placed together. The loop ends when
     every point is placed or the table is full: a non-full table always has a free slot
     within `table_size` steps, so no key is dropped while there is room.
@@ -135,11 +135,11 @@ def _hash_slots(key, valid, table_size: int):
 
     def body(state):
         table, slot, todo, filled, it = state
-        owner = table[slot]
-        claim = todo & (owner == empty)
+        # every unplaced point bids for its slot; bids for occupied slots are discarded
+        # below, so no gather of the slots' owners is needed first
         claims = (
             jnp.full((table_size,), empty, key.dtype)
-            .at[jnp.where(claim, slot, table_size)]
+            .at[jnp.where(todo, slot, table_size)]
             .min(key, mode="drop")
         )
         new = (table == empty) & (claims != empty)
@@ -169,14 +169,35 @@ def _voxel_downsample(cloud: Cloud, leaf, capacity: int, grid: str, min_points: 
     # capacity overflows); with `min_points > 1` any number of sparse voxels may be dropped
     # later, so the table must hold every occupied voxel: size it for all N points
     room = min(capacity, n) if min_points == 1 else n
-    table_size = 1 << max(10, (2 * room - 1).bit_length())
+    # a table of at least 4 slots per possible kept voxel (load <= 1/4 unless the capacity
+    # overflows): the probe runs, hence the rounds over all N points, stay short; the extra
+    # slots cost only table-sized work. With `min_points > 1` any number of sparse voxels may
+    # be dropped later, so the table must hold every occupied voxel: size it for all N points
+    table_size = 1 << max(10, (4 * room - 1).bit_length())
     table, slot, placed = _hash_slots(key, cloud.valid, table_size)
-    ones = placed.astype(jnp.int32)
-    per_slot = (
-        jnp.zeros((table_size,), jnp.int32)
+    # one scatter-add of the rows (x, y, z, 1, r, g, b, 0) into the table's slots gives the
+    # sums and counts of every voxel (one pass over N; the rest is table-sized). Counts
+    # accumulate in float: exact while a voxel holds fewer than 2**24 points (N < 2**24).
+    dtype = cloud.points.dtype
+    ones = jnp.ones((n, 1), dtype)
+    rows = [cloud.points, ones, cloud.colors.astype(dtype), jnp.zeros((n, 1), dtype)]
+    if n >= 2**24:
+        rows = rows[:1] + rows[2:]
+    sums = (
+        jnp.zeros((table_size, 8 if n < 2**24 else 7), dtype)
         .at[jnp.where(placed, slot, table_size)]
-        .add(ones, mode="drop")
+        .add(jnp.concatenate(rows, axis=1), mode="drop")
     )
+    if n < 2**24:
+        per_slot = sums[:, 3].astype(jnp.int32)
+        colour_sums = sums[:, 4:7]
+    else:
+        per_slot = (
+            jnp.zeros((table_size,), jnp.int32)
+            .at[jnp.where(placed, slot, table_size)]
+            .add(1, mode="drop")
+        )
+        colour_sums = sums[:, 3:6]
     keep = (table != big) & (per_slot >= max(min_points, 1))
     n_kept = jnp.sum(keep, dtype=jnp.int32)
     # the kept voxels in increasing key (PCL's output order): gather the first `capacity`
@@ -196,17 +217,11 @@ def _voxel_downsample(cloud: Cloud, leaf, capacity: int, grid: str, min_points: 
         .set(jnp.arange(capacity, dtype=jnp.int32), mode="drop")
     )
     index = jnp.where(placed, out_of_slot[slot], -1)
-    target = jnp.where(index >= 0, index, capacity)
-    w = (index >= 0).astype(cloud.points.dtype)
-    counts = jnp.zeros((capacity,), jnp.int32).at[target].add(ones, mode="drop")
-
-    def mean(x):
-        s = jnp.zeros((capacity,), x.dtype).at[target].add(x * w.astype(x.dtype), mode="drop")
-        return jnp.where(counts > 0, s / jnp.maximum(counts, 1).astype(x.dtype), 0)
-
+    counts = jnp.where(filled, per_slot[by_key], 0)
     got = counts > 0
-    points = jnp.stack([mean(cloud.points[:, a]) for a in range(3)], axis=1)
-    colors = jnp.stack([mean(cloud.colors[:, a]) for a in range(3)], axis=1)
+    denom = jnp.maximum(counts, 1).astype(dtype)[:, None]
+    points = jnp.where(got[:, None], sums[by_key, :3] / denom, 0)
+    colors = jnp.where(got[:, None], colour_sums[by_key] / denom, 0).astype(cloud.colors.dtype)
     # points left unplaced: more distinct voxels than table slots (>= 2 capacity)
     unplaced = jnp.any(cloud.valid & ~placed)
     out = Cloud(
