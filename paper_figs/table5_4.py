@@ -6,7 +6,8 @@ variances along its axes are `L^2 / 12` and `H^2 / 12`, so `lambda_1 / lambda_2 
 (9, 36 and 81 for the bricks' long faces). The thesis reports its ratios within 10 % of that
 over nine tests, on the long faces of the bricks.
 
-Two protocols, both with System 1 run with the pile's colour and brick size:
+Frames are the D435's 640x480 (the thesis' sensor) in quick runs too. Two protocols, both
+with System 1 run with the pile's colour and brick size:
 
 - **Fully visible long face** (the thesis' setting): among System 1's surfaces in the view
   that pass its rectangle test, the best-scored one that lies on a long (L x H) face which
@@ -79,7 +80,10 @@ def _face_of(normal, R):
 
 
 def run(quick: bool, out: Path) -> list[Row]:
-    h, w = SIZE[quick]
+    # the D435's 640x480 in quick runs too: at 320x240 the pixels (15 mm at 2.5 m) are
+    # coarser than the 1 cm voxels, so the sampling over an oblique face is uneven and few
+    # faces are seen whole at that resolution
+    h, w = SIZE[False]
     sc = coloured_piles(height=h, width=w, per_pile=3)
     q = ps.settled_qpos(out, sc, 20)
     rows, full_err, own_err, part_err = [], [], [], []

@@ -108,7 +108,7 @@ class System1Config(eqx.Module):
     curvature_threshold: float = 0.05
     min_surface_points: int = 100
     dims: tuple[float, float, float] = (0.6, 0.2, 0.2)
-    rect_tolerance: float = 0.1
+    rect_tolerance: float = 0.15
     d0: float = 0.3
     d_scale: float = 3.0
     a0: float = 0.0
