@@ -60,36 +60,65 @@ def _key_dtype():
     return jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
 
 
+def _valid_bounds(cols, valid):
+    """`(mins, maxs)` of each column over the valid entries (`inf`, `-inf` if none), in one
+    variadic reduction: a single pass over `N` (six separate reductions cost twice as much
+    on the CPU)."""
+    ops = [jnp.where(valid, c, jnp.inf) for c in cols] + [
+        jnp.where(valid, -c, jnp.inf) for c in cols
+    ]
+    inits = tuple(jnp.asarray(jnp.inf, c.dtype) for c in cols) * 2
+    out = lax.reduce(
+        tuple(ops),
+        inits,
+        lambda x, y: tuple(jnp.minimum(u, v) for u, v in zip(x, y, strict=True)),
+        (0,),
+    )
+    k = len(cols)
+    return out[:k], [-m for m in out[k:]]
+
+
 def voxel_keys(
     points: Float[Array, "N 3"], valid, leaf, grid: str = "pcl"
 ) -> tuple[Int[Array, " N"], Array]:
     """Linear voxel key of each point (x fastest) and whether the grid's size overflows the key.
 
     Invalid points get the largest key. See the module docstring for the two grids. Works
-    column by column (XLA's CPU code is far slower on the rows of an `(N, 3)` array).
+    column by column (XLA's CPU code is far slower on the rows of an `(N, 3)` array). The
+    cell index `f(c)` of a coordinate (`floor(c * inv)`, or `floor((c - lo) / leaf)`) is
+    monotone in `c` (correctly rounded products, differences and quotients are), so the
+    grid's bounds `min f(c) = f(min c)` and `max f(c) = f(max c)` come from the raw
+    coordinates' bounds, all found in one pass.
     """
+    if grid not in _GRIDS:
+        raise ValueError(f"grid must be one of {_GRIDS}, got {grid!r}")
     key_dtype = _key_dtype()
     big = jnp.iinfo(key_dtype).max
     leaf3 = jnp.broadcast_to(jnp.asarray(leaf), (3,))
-    cols = []
-    for a in range(3):
+    if grid == "pcl":
+        raw = [points[:, a].astype(jnp.float32) for a in range(3)]
+    else:
+        raw = [points[:, a].astype(jnp.result_type(float)) for a in range(3)]  # as Open3D
+    mins, maxs = _valid_bounds(raw, valid)
+    any_valid = mins[0] <= maxs[0]  # valid points are finite (`Cloud`)
+    ijk, dims = [], []
+    for a, c in enumerate(raw):
         if grid == "pcl":
             inv = jnp.float32(1) / leaf3[a].astype(jnp.float32)
-            cols.append(jnp.floor(points[:, a].astype(jnp.float32) * inv))
-        elif grid == "open3d":
-            c = points[:, a].astype(jnp.result_type(float))  # float64 under x64, as Open3D
-            size = leaf3[a].astype(c.dtype)
-            lo = jnp.min(jnp.where(valid, c, jnp.inf)) - size / 2
-            cols.append(jnp.floor((c - lo) / size))
+
+            def cell(x, inv=inv):
+                return jnp.floor(x * inv)
         else:
-            raise ValueError(f"grid must be one of {_GRIDS}, got {grid!r}")
-    any_valid = jnp.any(valid)
-    ijk, dims = [], []
-    for c in cols:
-        cmin = jnp.where(any_valid, jnp.min(jnp.where(valid, c, jnp.inf)), 0)
-        cmax = jnp.where(any_valid, jnp.max(jnp.where(valid, c, -jnp.inf)), 0)
+            size = leaf3[a].astype(c.dtype)
+            lo = mins[a] - size / 2
+
+            def cell(x, lo=lo, size=size):
+                return jnp.floor((x - lo) / size)
+
+        cmin = jnp.where(any_valid, cell(mins[a]), 0)
+        cmax = jnp.where(any_valid, cell(maxs[a]), 0)
         dims.append((cmax - cmin + 1).astype(jnp.float32))
-        ijk.append(jnp.where(valid, c - cmin, 0).astype(key_dtype))
+        ijk.append(jnp.where(valid, cell(c) - cmin, 0).astype(key_dtype))
     too_big = dims[0] * dims[1] * dims[2] >= float(big)
     d = [jnp.where(too_big, 1, x).astype(key_dtype) for x in dims]
     key = ijk[0] + d[0] * (ijk[1] + d[1] * ijk[2])
@@ -163,7 +192,9 @@ def _hash_slots(key, valid, table_size: int):
 @functools.partial(jax.jit, static_argnames=("capacity", "grid", "min_points"))
 def _voxel_downsample(cloud: Cloud, leaf, capacity: int, grid: str, min_points: int):
     n = cloud.capacity
+    cloud = eqx.tree_at(lambda c: c.valid, cloud, lax.optimization_barrier(cloud.valid))
     key, too_big = voxel_keys(cloud.points, cloud.valid, leaf, grid)
+    key = lax.optimization_barrier(key)
     big = jnp.iinfo(key.dtype).max
     # a table for at least twice the possible kept voxels (load factor <= 1/2 unless the
     # capacity overflows); with `min_points > 1` any number of sparse voxels may be dropped
