@@ -79,12 +79,29 @@ def _face_of(normal, R):
     return int(np.argmax(np.abs(R.T @ normal)))
 
 
+RING = 12  # camera positions per pile, 30 degrees apart
+THESIS_VIEWS = (0, 4, 8)  # 120 degrees apart: `coloured_piles(per_pile=3)`'s views
+ORDER = THESIS_VIEWS + (2, 6, 10, 1, 3, 5, 7, 9, 11)
+
+
+def _long_face_seen(exact, K, centres, rots, extents, dims) -> bool:
+    """Whether the render shows a long (L x H) face of a brick of this class whole."""
+    for g in range(len(centres)):
+        if not np.allclose(extents[g], dims):
+            continue
+        share = visible_faces(exact, K, centres[g], rots[g], extents[g], g)
+        long_faces = [k for k in range(3) if not np.isclose(extents[g][k], dims[0])]
+        if any(share[k].max() >= 0.99 for k in long_faces):
+            return True
+    return False
+
+
 def run(quick: bool, out: Path) -> list[Row]:
     # the D435's 640x480 in quick runs too: at 320x240 the pixels (15 mm at 2.5 m) are
     # coarser than the 1 cm voxels, so the sampling over an oblique face is uneven and few
     # faces are seen whole at that resolution
     h, w = SIZE[False]
-    sc = coloured_piles(height=h, width=w, per_pile=3)
+    sc = coloured_piles(height=h, width=w, per_pile=RING)
     q = ps.settled_qpos(out, sc, 20)
     rows, full_err, own_err, part_err = [], [], [], []
     extents = np.asarray(sc.model.extents)
@@ -92,8 +109,21 @@ def run(quick: bool, out: Path) -> list[Row]:
         dims = tuple(float(x) for x in BRICK_EXTENTS[pile])
         L, H = dims[0], dims[2]
         expected = (L / H) ** 2
-        for view in range(3):
-            index = 3 * pile + view
+        # protocol 1's views: the first three (thesis' views first) whose render shows a long
+        # face of this class whole; protocol 2's: the thesis' three
+        chosen, looked = [], 0
+        for k in ORDER:
+            index = RING * pile + k
+            exact = ps.exact_frame(out, sc, q, index, "exact")
+            K = np.asarray(sc.cameras.K[index], np.float64)
+            centres, rots = ps.objects_in_camera(sc, q, index)
+            looked += 1
+            if _long_face_seen(exact, K, centres, rots, extents, dims):
+                chosen.append(k)
+            if len(chosen) == 3:
+                break
+        for k in sorted(set(chosen) | set(THESIS_VIEWS), key=ORDER.index):
+            index = RING * pile + k
             exact = ps.exact_frame(out, sc, q, index, "exact")
             (cloud,), _ = ps.noisy_clouds(sc, exact, index, 1, seed=300 + index)
             T_bc = ps.base_from_camera(np.asarray(sc.cameras.T_world_cam[index]))
@@ -106,78 +136,95 @@ def run(quick: bool, out: Path) -> list[Row]:
             axes = np.asarray(s.frames.axes)
             face_c = np.asarray(s.centre, np.float64)
             score = np.asarray(s.scores)[:, 3]
-            label = f"{NAMES[pile]} pile, view {view + 1}"
-            # protocol 1: the best System 1 rectangle on a fully visible long face
-            best, best_score, why = None, -np.inf, ""
-            for i in np.nonzero(np.asarray(s.is_rectangle))[0]:
-                g = ground_truth_brick(face_c[i], centres, rots, extents)
-                k = _face_of(axes[i, :, 2], rots[g])
-                if np.isclose(extents[g][k], L):  # an end face (H x H), not L x H
-                    continue
-                side = int(rots[g][:, k] @ (face_c[i] - centres[g]) > 0)
-                share = visible_faces(exact, K, centres[g], rots[g], extents[g], g)[k, side]
-                if share >= 0.99 and score[i] > best_score:
-                    best, best_score, why = i, score[i], f"brick {g}, {100 * share:.0f} % seen"
-            if best is None:
-                rows.append(
-                    Row(
-                        "5.4",
-                        f"{label}: fully visible long face",
-                        "within 10 %",
-                        "no System 1 rectangle on a fully visible long face",
-                        "",
+            label = f"{NAMES[pile]} pile, camera at {45 + 30 * k} deg"
+            if k in chosen:
+                # protocol 1: the best System 1 rectangle on a fully visible long face
+                best, best_score, why = None, -np.inf, ""
+                for i in np.nonzero(np.asarray(s.is_rectangle))[0]:
+                    g = ground_truth_brick(face_c[i], centres, rots, extents)
+                    f = _face_of(axes[i, :, 2], rots[g])
+                    if np.isclose(extents[g][f], L):  # an end face (H x H), not L x H
+                        continue
+                    side = int(rots[g][:, f] @ (face_c[i] - centres[g]) > 0)
+                    share = visible_faces(exact, K, centres[g], rots[g], extents[g], g)[f, side]
+                    if share >= 0.99 and score[i] > best_score:
+                        best, best_score = i, score[i]
+                        why = f"brick {g}, {100 * share:.0f} % seen"
+                if best is None:
+                    full_err.append(np.inf)
+                    rows.append(
+                        Row(
+                            "5.4",
+                            f"{label}: fully visible long face",
+                            "within 10 %",
+                            "no System 1 rectangle on the fully visible long faces",
+                            "",
+                        )
                     )
-                )
-            else:
-                ratio = lam[best, 0] / lam[best, 1]
-                err = abs(ratio - expected) / expected
-                full_err.append(err)
-                rows.append(
-                    Row(
-                        "5.4",
-                        f"{label}: lambda1/lambda2 vs (L/H)^2, fully visible long face",
-                        "within 10 %",
-                        f"{ratio:.1f} vs {expected:.0f} ({100 * err:.0f} %)",
-                        f"face {float(s.width[best]):.2f} x {float(s.height[best]):.2f} m, {why}",
+                else:
+                    ratio = lam[best, 0] / lam[best, 1]
+                    err = abs(ratio - expected) / expected
+                    full_err.append(err)
+                    rows.append(
+                        Row(
+                            "5.4",
+                            f"{label}: lambda1/lambda2 vs (L/H)^2, fully visible long face",
+                            "within 10 %",
+                            f"{ratio:.1f} vs {expected:.0f} ({100 * err:.0f} %)",
+                            f"face {float(s.width[best]):.2f} x {float(s.height[best]):.2f} m, "
+                            + why,
+                        )
                     )
-                )
-            # protocol 2: System 1's own choice, against the model face it matched
-            if bool(frame.best.found):
-                i = int(frame.best.index)
-                wd, ht = float(frame.best.width), float(frame.best.height)
-                faces = [(dims[0], dims[2]), (dims[1], dims[2])]
-                a, b = min(faces, key=lambda f: abs(f[0] - wd) + abs(f[1] - ht))
-                own_err.append(abs(lam[i, 0] / lam[i, 1] - (a / b) ** 2) / (a / b) ** 2)
-            # partial-occlusion test: the visible rectangle's own ratio
-            for i in np.nonzero(np.asarray(s.partial))[0]:
-                wd, ht = float(s.width[i]), float(s.height[i])
-                part_err.append(abs(lam[i, 0] / lam[i, 1] - (wd / ht) ** 2) / (wd / ht) ** 2)
-    if full_err:
+            if k in THESIS_VIEWS:
+                # protocol 2: System 1's own choice, against the model face it matched
+                if bool(frame.best.found):
+                    i = int(frame.best.index)
+                    wd, ht = float(frame.best.width), float(frame.best.height)
+                    faces = [(dims[0], dims[2]), (dims[1], dims[2])]
+                    a, b = min(faces, key=lambda f: abs(f[0] - wd) + abs(f[1] - ht))
+                    own_err.append(abs(lam[i, 0] / lam[i, 1] - (a / b) ** 2) / (a / b) ** 2)
+                else:
+                    own_err.append(np.inf)
+                # partial-occlusion test: the visible rectangle's own ratio
+                for i in np.nonzero(np.asarray(s.partial))[0]:
+                    wd, ht = float(s.width[i]), float(s.height[i])
+                    part_err.append(abs(lam[i, 0] / lam[i, 1] - (wd / ht) ** 2) / (wd / ht) ** 2)
         rows.append(
             Row(
                 "5.4",
-                "tests within 10 % of (L/H)^2, fully visible long faces",
-                "9 of 9",
-                f"{int(np.sum(np.asarray(full_err) <= 0.10))} of {len(full_err)}",
-                f"median error {100 * np.median(full_err):.0f} %; visibility from the render "
-                "(selection only)",
+                f"{NAMES[pile]} pile: views with a long face seen whole",
+                "3",
+                f"{len(chosen)} of the {looked} looked at",
+                f"a ring of {RING} camera positions 2.5 m out; the thesis' three first",
             )
         )
-    if own_err:
-        rows.append(
-            Row(
-                "5.4",
-                "System 1's best surface within 10 % of its model face's ratio",
-                "",
-                f"{int(np.sum(np.asarray(own_err) <= 0.10))} of {len(own_err)}",
-                f"median error {100 * np.median(own_err):.0f} %; no ground truth (end faces "
-                "count against (W/H)^2 = 1)",
-            )
-        )
+    full = np.asarray(full_err)
     rows.append(
         Row(
             "5.4",
-            "partly hidden faces (partial-occlusion test): within 10 % of (w/h)^2 visible",
+            "tests within 10 % of (L/H)^2, fully visible long faces",
+            "9 of 9",
+            f"{int(np.sum(full <= 0.10))} of {len(full)}",
+            f"median error {100 * np.median(full[np.isfinite(full)]):.0f} %; views and faces "
+            "chosen by visibility in the render (selection only)"
+            if np.isfinite(full).any()
+            else "",
+        )
+    )
+    own = np.asarray(own_err)
+    rows.append(
+        Row(
+            "5.4",
+            "thesis' views, System 1's best surface within 10 % of its model face's ratio",
+            "",
+            f"{int(np.sum(own <= 0.10))} of {len(own)}",
+            "no ground truth: partly hidden faces count; end faces against (W/H)^2 = 1",
+        )
+    )
+    rows.append(
+        Row(
+            "5.4",
+            "thesis' views, partly hidden faces (partial-occlusion test): within 10 % of (w/h)^2",
             "",
             f"{int(np.sum(np.asarray(part_err) <= 0.10))} of {len(part_err)}",
             "w, h: the surface's visible extents; such a face is not a (L/H)^2 test"
