@@ -196,15 +196,13 @@ def _voxel_downsample(cloud: Cloud, leaf, capacity: int, grid: str, min_points: 
     key, too_big = voxel_keys(cloud.points, cloud.valid, leaf, grid)
     key = lax.optimization_barrier(key)
     big = jnp.iinfo(key.dtype).max
-    # a table for at least twice the possible kept voxels (load factor <= 1/2 unless the
-    # capacity overflows); with `min_points > 1` any number of sparse voxels may be dropped
-    # later, so the table must hold every occupied voxel: size it for all N points
+    # a table of at least 4 slots per possible kept voxel up to 2**17 slots, 2 beyond (load
+    # <= 1/4 or 1/2 unless the capacity overflows): the probe runs, hence the rounds over all
+    # N points, stay short; the extra slots cost table-sized work in every round. With
+    # `min_points > 1` any number of sparse voxels may be dropped later, so the table must
+    # hold every occupied voxel: size it for all N points
     room = min(capacity, n) if min_points == 1 else n
-    # a table of at least 4 slots per possible kept voxel (load <= 1/4 unless the capacity
-    # overflows): the probe runs, hence the rounds over all N points, stay short; the extra
-    # slots cost only table-sized work. With `min_points > 1` any number of sparse voxels may
-    # be dropped later, so the table must hold every occupied voxel: size it for all N points
-    table_size = 1 << max(10, (4 * room - 1).bit_length())
+    table_size = 1 << max(10, (max(2 * room, min(4 * room, 2**17)) - 1).bit_length())
     table, slot, placed = _hash_slots(key, cloud.valid, table_size)
     # one scatter-add of the rows (x, y, z, 1, r, g, b, 0) into the table's slots gives the
     # sums and counts of every voxel (one pass over N; the rest is table-sized). Counts
