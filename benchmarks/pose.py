@@ -199,6 +199,185 @@ def bench_system1(args, repeats):
     return [row]
 
 
+def bench_system1_front_end(args, repeats):
+    """System 1's front end (Table 5.3's stages) one stage at a time, each peer on the same
+    input as ours (our previous stage's output), results checked before timing.
+
+    Ours: the stage alone under `jax.jit`, inputs already on the device, outputs left there
+    (`block_until_ready`; no host-device transfer). Peers: inputs already in their library's
+    containers (the Open3D `PointCloud`, numpy arrays), outputs left there.
+    """
+    import jax
+    import numpy as np
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from pose import load_pcd
+    from pose.neighbours import knn
+    from pose.normals import estimate_normals
+    from pose.region_growing import region_growing, region_growing_reference
+    from pose.voxel import voxel_downsample
+
+    cfg = system1_tutorial_config()
+    path = args.data_dir / "pcl_data" / "tutorials" / "region_growing_tutorial.pcd"
+    cloud = jax.device_put(load_pcd(path))
+    host = np.asarray(cloud.points)[np.asarray(cloud.valid)].astype(np.float64)
+    rows = []
+
+    def row(stage, t_ours, t_peer, peer, check, **extra):
+        r = {
+            "case": f"System 1 front end: {stage}",
+            "ours_ms": 1e3 * t_ours,
+            "open3d_ms": 1e3 * t_peer,
+            "ratio": t_peer / t_ours,
+            "peer": peer,
+            "check": check,
+            **extra,
+        }
+        print_row(r)
+        rows.append(r)
+
+    # 1. voxel grid (PCL's grid, as System 1 uses) against Open3D's voxel_down_sample
+    f_vox = jax.jit(lambda c: voxel_downsample(c, cfg.leaf, capacity=cfg.capacity).cloud)
+    vox = jax.block_until_ready(f_vox(cloud))
+    n = int(vox.valid.sum())  # valid slots come first
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(host))
+    o3d_vox = pc.voxel_down_sample(cfg.leaf)
+    keys = np.floor(host.astype(np.float32) * np.float32(1 / np.float32(cfg.leaf)))
+    n_unique = len(np.unique(keys, axis=0))
+    row(
+        "voxel grid (20 mm)",
+        median_time(lambda: jax.block_until_ready(f_vox(cloud)), repeats),
+        median_time(lambda: pc.voxel_down_sample(cfg.leaf), repeats),
+        "open3d voxel_down_sample",
+        f"ours {n} voxels = numpy unique {n_unique} (PCL's grid); Open3D's grid (origin "
+        f"min - leaf/2) {len(o3d_vox.points)}",
+        points=int(cloud.capacity),
+    )
+
+    # 2. normals and curvature, all neighbours within the radius, on our voxel cloud
+    f_nrm = jax.jit(
+        lambda c: estimate_normals(c, cfg.normal_radius, max_candidates=cfg.max_candidates)
+    )
+    nrm = jax.block_until_ready(f_nrm(vox))
+    vp = np.asarray(vox.points)[:n].astype(np.float64)
+    pv = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vp))
+    radius = o3d.geometry.KDTreeSearchParamRadius(cfg.normal_radius)
+
+    def o3d_normals_curvature():
+        pv.estimate_covariances(radius)
+        lam, vec = np.linalg.eigh(np.asarray(pv.covariances))
+        return vec[:, :, 0], lam[:, 0] / np.maximum(lam.sum(1), 1e-30)
+
+    n_o3d, c_o3d = o3d_normals_curvature()
+    ok = np.asarray(nrm.valid)[:n]
+    dots = np.abs(np.sum(np.asarray(nrm.normals)[:n][ok] * n_o3d[ok], axis=1))
+    dcurv = np.abs(np.asarray(nrm.curvature)[:n][ok] - c_o3d[ok])
+    t_ours = median_time(lambda: jax.block_until_ready(f_nrm(vox)), repeats)
+    row(
+        "normals + curvature (r 60 mm)",
+        t_ours,
+        median_time(o3d_normals_curvature, repeats),
+        "open3d estimate_covariances(Radius) + numpy eigh",
+        f"{ok.sum()}/{n} normals: |cos| >= 1 - 1e-4 at {np.mean(dots >= 1 - 1e-4):.4f}, min "
+        f"{dots.min():.5f}; curvature max |diff| {dcurv.max():.1e}",
+    )
+    hybrid = o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius, cfg.max_candidates)
+    row(
+        "normals only (r 60 mm)",
+        t_ours,
+        median_time(lambda: pv.estimate_normals(hybrid), repeats),
+        f"open3d estimate_normals(Hybrid(r, {cfg.max_candidates})), no curvature",
+        "same neighbourhoods as the Radius search (no point has more than "
+        f"{cfg.max_candidates} neighbours: {int(np.asarray(nrm.count)[:n].max())} at most)",
+    )
+
+    # 3. the 30 nearest within the radius (System 1's neighbour lists)
+    k = cfg.n_neighbours
+    f_knn = jax.jit(
+        lambda c: knn(c.points, c.valid, k, cfg.neighbour_radius, max_candidates=cfg.max_candidates)
+    )
+    nb = jax.block_until_ready(f_knn(vox))
+    ours_idx = np.asarray(nb.index)[:n]
+
+    def o3d_knn():
+        t = o3d.core.Tensor(vp)
+        s = o3d.core.nns.NearestNeighborSearch(t)
+        s.hybrid_index(cfg.neighbour_radius)
+        return s.hybrid_search(t, cfg.neighbour_radius, k)
+
+    idx, _, _ = o3d_knn()
+    peer_idx = idx.numpy()
+
+    def same_sets(a, b):
+        return np.mean([set(x[x >= 0]) == set(y[y >= 0]) for x, y in zip(a, b, strict=True)])
+
+    same = same_sets(ours_idx, peer_idx)
+    tree_d, tree_i = cKDTree(vp).query(vp, k, distance_upper_bound=cfg.neighbour_radius)
+    tree_i = np.where(np.isfinite(tree_d), tree_i, -1)
+    same_tree = same_sets(ours_idx, tree_i)
+    t_ours = median_time(lambda: jax.block_until_ready(f_knn(vox)), repeats)
+    check = (
+        f"same neighbour set in {same:.4f} of rows (Open3D), {same_tree:.4f} (scipy); "
+        "others differ in ties at the 30th distance"
+    )
+    row(
+        "30-NN within 60 mm",
+        t_ours,
+        median_time(o3d_knn, repeats),
+        "open3d core.nns hybrid_index + hybrid_search",
+        check,
+    )
+    row(
+        "30-NN within 60 mm",
+        t_ours,
+        median_time(
+            lambda: cKDTree(vp).query(vp, k, distance_upper_bound=cfg.neighbour_radius, workers=-1),
+            repeats,
+        ),
+        "scipy cKDTree build + query (all cores)",
+        check,
+    )
+
+    # 4. region growing on our normals and lists, against the numba reference (PCL's rules)
+    opts = dict(
+        smoothness=cfg.smoothness,
+        curvature_threshold=cfg.curvature_threshold,
+        min_size=cfg.min_surface_points,
+        n_neighbours=k,
+    )
+
+    def ours_rg(nb, nrm):
+        return region_growing(
+            nb.index,
+            nrm.normals,
+            nrm.curvature,
+            nrm.valid,
+            max_segments=cfg.max_segments,
+            max_iterations=cfg.max_iterations,
+            **opts,
+        )
+
+    f_rg = jax.jit(ours_rg)
+    seg = jax.block_until_ready(f_rg(nb, nrm))
+    h_nbr, h_n = ours_idx, np.asarray(nrm.normals)[:n]
+    h_c, h_v = np.asarray(nrm.curvature)[:n], ok
+
+    def ref_rg():
+        return region_growing_reference(h_nbr, h_n, h_c, h_v, **opts)
+
+    ref = ref_rg()
+    labels = np.asarray(seg.labels)[:n]
+    row(
+        "region growing",
+        median_time(lambda: jax.block_until_ready(f_rg(nb, nrm)), repeats),
+        median_time(ref_rg, repeats),
+        "numba reference (PCL's rules)",
+        f"labels equal: {bool(np.array_equal(labels, ref))} ({int(ref.max()) + 1} regions)",
+    )
+    return rows
+
+
 def bench_region_growing(args, repeats):
     import jax
     import jax.numpy as jnp
@@ -271,6 +450,7 @@ def main(argv=None):
     rows = (
         bench_system2(args, repeats)
         + bench_system1(args, repeats)
+        + ([] if args.skip_open3d else bench_system1_front_end(args, repeats))
         + bench_region_growing(args, repeats)
     )
     _machine.write_json(args.json, {"machine": info, "results": rows})
