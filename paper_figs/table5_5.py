@@ -1,19 +1,36 @@
 """Table 5.5: System 2's bounding-box centres for seven trials of primitives, two cameras.
 
-`scenes.table5_5_trial(k)` places Gazebo's unit box, sphere and cylinder so that their centres
-are Table 5.5's box centres in the first camera's optical frame; two calibrated D435 cameras
-see them (noise `paper_figs._pose_scenes.GAZEBO`, as Tables 5.1-5.4: the D435 preset's 2 % of
-depth at 2 m becomes 16 cm at 4 m, far noisier than the thesis' Gazebo camera). The thesis
-places its cameras "facing the objects from multiple viewpoints"; here the second camera sees
-the objects from the side, a quarter turn about their centroid from the first (same height and
-distance), so the fused cloud covers two faces that meet at an edge (a front and a back face
-alone would be two clusters). With `scenes`' own pair (the second camera 0.6 m beside the
-first) only the front faces are seen and every box centre sits about half an object in front
-of the true one; that variant is reported too. Both cameras are about 0.1 m above the ground
-(the table's centres put the objects 0.4 m above the camera), so no top face is seen, and the
-PCA box of an L-shaped pair of faces is turned about 45 degrees from the object's edges: its
-centre is biased towards the cameras. Each box centre is compared with the nearest object's
-true centre, in camera 1's frame (the frame of the thesis' table).
+**Scenes.** `scenes.table5_5_trial(k)`, k = 1..7 (15 objects: one in each of trials 1-3, three
+in each of trials 4-7), places Gazebo's unit box, sphere (diameter 1 m) and cylinder (1 m
+across and high) on flat ground so that their centres are Table 5.5's box centres in the first
+camera's optical frame. Two calibrated D435 cameras see them (noise
+`paper_figs._pose_scenes.GAZEBO`, as Tables 5.1-5.4), both about 0.1 and 0.5 m above the
+ground (the table's centres put the objects 0.4 m above the first camera), so no top face is
+seen. The thesis places its cameras "facing the objects from multiple viewpoints"; two
+placements of the second camera are run:
+
+- *quarter turn*: a quarter turn about the objects' centroid from the first camera (same
+  height and distance), so the fused cloud covers two faces of each object that meet at an
+  edge;
+- *side by side*: `scenes`' own pair, 0.6 m beside and 0.4 m above the first camera, so both
+  see (nearly) the same front faces.
+
+**Boxes.** System 2 (`pose.system2_fused`, the clouds fused in the world frame) with three box
+fits: the gravity box (default: up the RANSAC plane's normal, the footprint's minimum-perimeter
+rectangle across, from the plane to the highest point); the gravity box with the class
+extents known (Gazebo's unit shapes: `(1, 1, 1)` m; the box keeps them and extends away from
+the cameras from the faces they see); the PCA box (extremes along the principal axes, the
+thesis' box). From an L-shaped pair of faces the PCA box is turned about 45 degrees from the
+object's edges and its centre pulled towards the cameras; from front faces alone any box fitted
+to the points alone sits half an object in front of the true centre, which only known extents
+undo.
+
+**Matching.** Objects and box centres are compared in camera 1's frame (the table's frame).
+All object-box pairs within the gate `GATE` (0.25 m) are taken in order of increasing
+distance, each object and each box at most once: a matched object's error is the Euclidean
+distance between its true centre (ground truth of the scene) and its box's centre; an object
+left without a box is *missed*, a box left without an object is a *phantom*. Recall =
+matched / objects, precision = matched / boxes. The mean error is over matched objects.
 """
 
 from __future__ import annotations
@@ -43,7 +60,10 @@ THESIS_ERROR = {
     6: {"box": 0.0, "sphere": 0.0778, "cylinder": 0.0437},
     7: {"box": 0.0054, "sphere": 0.1094, "cylinder": 0.0526},
 }
-CONFIG = System2Config(
+THESIS_MEAN = float(np.mean([e for t in THESIS_ERROR.values() for e in t.values()]))
+GATE = 0.25  # m: a box centre farther than this from every object matches none
+UNIT_EXTENTS = (1.0, 1.0, 1.0)  # Gazebo's unit box, sphere and cylinder (scenes.primitives)
+_BASE = dict(
     leaf=0.02,
     max_distance=8.0,
     ransac_threshold=0.02,
@@ -52,6 +72,13 @@ CONFIG = System2Config(
     capacity=32768,
     max_clusters=64,
 )
+ARMS = {
+    "gravity box": System2Config(**_BASE),
+    "gravity box, class extents known": System2Config(**_BASE, extents=UNIT_EXTENTS),
+    "PCA box": System2Config(**_BASE, box="pca"),
+}
+PLACEMENTS = {"quarter turn": True, "side by side": False}
+CONFIG = ARMS["gravity box"]
 
 
 def opposite_pair(sc):
@@ -68,104 +95,133 @@ def opposite_pair(sc):
     return sc._replace(cameras=cams, name=sc.name + "_opposite")
 
 
-def trial(out: Path, k: int, quick: bool, opposite: bool = True):
+def match(truth: np.ndarray, centres: np.ndarray, gate: float = GATE):
+    """Greedy gated matching (module docstring): `box[i]` (index or -1) per object, and the
+    boxes matched to no object."""
+    d = np.linalg.norm(truth[:, None, :] - centres[None, :, :], axis=2)
+    box = np.full(len(truth), -1)
+    used = np.zeros(len(centres), bool)
+    for flat in np.argsort(d, axis=None):
+        i, j = np.unravel_index(flat, d.shape)
+        if d[i, j] > gate:
+            break
+        if box[i] < 0 and not used[j]:
+            box[i], used[j] = j, True
+    return box, np.flatnonzero(~used)
+
+
+def clouds_for(out: Path, k: int, quick: bool, quarter: bool):
+    """The two cameras' noisy clouds, their `T_world_cam`s and the objects' world centres."""
     h, w = (240, 320) if quick else (480, 640)
-    sc = table5_5_trial(k, height=h, width=w)
-    q = ps.settled_qpos(out, sc, 0)
-    if opposite:
-        sc = opposite_pair(sc)
+    base = table5_5_trial(k, height=h, width=w)
+    q = ps.settled_qpos(out, base, 0)
+    sc = opposite_pair(base) if quarter else base
     clouds = []
     for cam in range(2):
-        exact = ps.exact_frame(out, sc, q, cam, "exact")
+        # camera 1 is the same in both placements: one render serves both
+        exact = ps.exact_frame(out, base if cam == 0 else sc, q, cam, "exact")
         (c,), _ = ps.noisy_clouds(sc, exact, cam, 1, seed=500 + 10 * k + cam)
         clouds.append(c)
     Ts = [np.asarray(sc.cameras.T_world_cam[i]) for i in range(2)]
-    det = system2_fused(jax.random.key(k), clouds, Ts, CONFIG)
+    return clouds, Ts, np.asarray(sc.model.init_pose)[:, :3]
+
+
+def evaluate(det, Ts, truth_w):
+    """Box centres in camera 1's frame, matched to the objects."""
     T1 = Ts[0]
     valid = np.asarray(det.valid)
-    centres_w = np.asarray(det.boxes.center)[valid]
-    centres_c = (centres_w - T1[:3, 3]) @ T1[:3, :3]
-    names = list(TABLE5_5_CENTRES[k])
-    truth_w = np.asarray(sc.model.init_pose)[:, :3]
+    centres_c = (np.asarray(det.boxes.center)[valid] - T1[:3, 3]) @ T1[:3, :3]
     truth_c = (truth_w - T1[:3, 3]) @ T1[:3, :3]
-    found = {}
-    for i, name in enumerate(names):
-        if len(centres_c) == 0:
-            break
-        j = int(np.argmin(np.linalg.norm(centres_c - truth_c[i], axis=1)))
-        found[name] = (centres_c[j], float(np.linalg.norm(centres_c[j] - truth_c[i])))
-    corners = np.asarray(box_corners(det.boxes))[valid]
-    return names, found, int(det.count), corners, clouds, Ts
+    box, phantoms = match(truth_c, centres_c)
+    errors = [
+        float(np.linalg.norm(centres_c[j] - truth_c[i])) if j >= 0 else None
+        for i, j in enumerate(box)
+    ]
+    found = [centres_c[j] if j >= 0 else None for j in box]
+    return found, errors, len(centres_c), len(phantoms), np.asarray(box_corners(det.boxes))[valid]
+
+
+def _figure(out: Path, k: int, clouds, Ts, corners):
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    for c, T in zip(clouds, Ts, strict=True):
+        p = np.asarray(c.points)[np.asarray(c.valid)][::7]
+        p = p @ T[:3, :3].T + T[:3, 3]
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.2, alpha=0.3)
+    for box in corners:
+        for a in range(8):
+            for b in range(a + 1, 8):
+                if bin(a ^ b).count("1") == 1:
+                    ax.plot(*np.stack([box[a], box[b]]).T, "r-", lw=1)
+    ax.set_title(f"Fig. 5.8-like: trial {k}, fused cameras, gravity boxes")
+    fig.savefig(out / "table5_5_boxes.png", dpi=120)
+    plt.close(fig)
+
+
+def _fmt(e):
+    return "missed" if e is None else f"{e:.4f}"
 
 
 def run(quick: bool, out: Path) -> list[Row]:
-    trials = (1, 4) if quick else tuple(range(1, 8))
-    rows, errs = [], []
-    fig = None
-    for k in trials:
-        names, found, count, corners, clouds, Ts = trial(out, k, quick)
-        for name in names:
-            if name not in found:
+    trials = tuple(range(1, 8))
+    rows: list[Row] = []
+    summary: list[Row] = []
+    for placement, quarter in PLACEMENTS.items():
+        results = {arm: [] for arm in ARMS}  # per arm: (k, names, found, errors, boxes, ph)
+        for k in trials:
+            clouds, Ts, truth_w = clouds_for(out, k, quick, quarter)
+            names = list(TABLE5_5_CENTRES[k])
+            for arm, config in ARMS.items():
+                det = system2_fused(jax.random.key(k), clouds, Ts, config)
+                found, errors, n_boxes, n_ph, corners = evaluate(det, Ts, truth_w)
+                results[arm].append((k, names, found, errors, n_boxes, n_ph))
+                if quarter and arm == "gravity box" and k == 4:
+                    _figure(out, k, clouds, Ts, corners)
+        for arm, per_trial in results.items():
+            label = f"{arm}, {placement}"
+            errs, n_obj, n_match, n_boxes, n_ph = [], 0, 0, 0, 0
+            for k, names, found, errors, boxes, ph in per_trial:
+                matched = [e for e in errors if e is not None]
+                errs += matched
+                n_obj += len(names)
+                n_match += len(matched)
+                n_boxes += boxes
+                n_ph += ph
+                if arm == "gravity box" and quarter:
+                    cells = [
+                        f"{n} ({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}) {e:.4f}"
+                        if e is not None
+                        else f"{n} missed"
+                        for n, c, e in zip(names, found, errors, strict=True)
+                    ]
+                else:
+                    cells = [f"{n} {_fmt(e)}" for n, e in zip(names, errors, strict=True)]
+                thesis = "; ".join(
+                    f"{n} ({TABLE5_5_CENTRES[k][n][0]:.3f}, {TABLE5_5_CENTRES[k][n][1]:.3f}, "
+                    f"{TABLE5_5_CENTRES[k][n][2]:.3f}) {THESIS_ERROR[k][n]}"
+                    if arm == "gravity box" and quarter
+                    else f"{n} {THESIS_ERROR[k][n]}"
+                    for n in names
+                )
                 rows.append(
                     Row(
                         "5.5",
-                        f"trial {k} {name}",
-                        f"{THESIS_ERROR[k][name]} m",
-                        "not detected",
-                        f"{count} clusters",
+                        f"trial {k}, {label}: box centre (m), error (m)",
+                        thesis,
+                        "; ".join(cells),
+                        f"{len(matched)}/{len(names)} found, {boxes} boxes, {ph} phantom",
                     )
                 )
-                continue
-            c, e = found[name]
-            errs.append(e)
-            thesis_c = TABLE5_5_CENTRES[k][name]
-            rows.append(
+            mean = f"{np.mean(errs):.4f}" if errs else "n/a"
+            precision = n_match / n_boxes if n_boxes else 0.0
+            summary.append(
                 Row(
                     "5.5",
-                    f"trial {k} {name}: box centre (m), error (m)",
-                    f"({thesis_c[0]:.3f}, {thesis_c[1]:.3f}, {thesis_c[2]:.3f}), "
-                    f"{THESIS_ERROR[k][name]}",
-                    f"({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}), {e:.4f}",
-                    f"{count} clusters, two cameras fused",
+                    f"mean box-centre error (m), recall, precision, phantoms: {label}",
+                    f"{THESIS_MEAN:.4f} (15 objects), 15/15 found",
+                    f"{mean}; recall {n_match}/{n_obj} ({n_match / n_obj:.0%}); precision "
+                    f"{precision:.0%} ({n_boxes} boxes); {n_ph} phantom",
+                    f"gate {GATE} m; target <= 0.032 m, recall 100 %, no phantom",
                 )
             )
-        if fig is None and len(names) == 3:
-            fig = plt.figure(figsize=(6, 5))
-            ax = fig.add_subplot(projection="3d")
-            for c, T in zip(clouds, Ts, strict=True):
-                p = np.asarray(c.points)[np.asarray(c.valid)][::7]
-                p = p @ T[:3, :3].T + T[:3, 3]
-                ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.2, alpha=0.3)
-            for box in corners:
-                for a in range(8):
-                    for b in range(a + 1, 8):
-                        if bin(a ^ b).count("1") == 1:
-                            ax.plot(*np.stack([box[a], box[b]]).T, "r-", lw=1)
-            ax.set_title(f"Fig. 5.8-like: trial {k}, fused cameras and boxes")
-            fig.savefig(out / "table5_5_boxes.png", dpi=120)
-            plt.close(fig)
-    if errs:
-        rows.append(
-            Row(
-                "5.5",
-                "mean box-centre error (m)",
-                "0.032 (15 objects)",
-                f"{np.mean(errs):.4f} ({len(errs)} objects)",
-                "second camera a quarter turn round",
-            )
-        )
-    near = []
-    for k in trials:
-        _, found, _, _, _, _ = trial(out, k, quick, opposite=False)
-        near += [e for _, e in found.values()]
-    if near:
-        rows.append(
-            Row(
-                "5.5",
-                "mean box-centre error, scenes' side-by-side camera pair (m)",
-                "0.032",
-                f"{np.mean(near):.4f} ({len(near)} objects)",
-                "front faces only: centres pulled towards the cameras",
-            )
-        )
-    return rows
+    return rows + summary

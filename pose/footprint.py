@@ -1,4 +1,4 @@
-"""Gravity-aligned boxes of objects resting on a plane: plane normal up, minimum-area footprint.
+"""Gravity-aligned boxes of objects resting on a plane: plane normal up, footprint rectangle.
 
 An object standing on a plane `n . p + d = 0` (unit `n`) is boxed in a frame whose third axis
 is the plane's normal turned to the cameras' side, `u = sigma n` with
@@ -8,30 +8,45 @@ orthonormal basis of the plane (`e_1 x e_2 = u`), a point's footprint is
 `q = ((p - m) . e_1, (p - m) . e_2)`, `m` the projection of its cluster's mean on the plane
 (centring keeps float32 coordinates small).
 
-**Footprint rectangle.** The footprint's minimum-area enclosing rectangle: for an angle
-`theta` in `[0, pi/2)` the rectangle with axes `a_1 = (cos theta, sin theta)`,
-`a_2 = (-sin theta, cos theta)` spans the extremes of `q . a_1` and `q . a_2`, area
-`A(theta) = (max q.a_1 - min q.a_1)(max q.a_2 - min q.a_2)` (`theta + pi/2` gives the same
-rectangle). `A` is continuous and its minima lie where a side is collinear with an edge of the
-footprint's convex hull, which a grid cannot hit exactly, so the search is coarse to fine:
+**Footprint rectangle.** For an angle `theta` in `[0, pi/2)` the rectangle with axes
+`a_1 = (cos theta, sin theta)`, `a_2 = (-sin theta, cos theta)` spans the extremes of `q . a_1`
+and `q . a_2`, sides `w = max q.a_1 - min q.a_1`, `v = max q.a_2 - min q.a_2` (`theta + pi/2`
+gives the same rectangle). The objective `A(theta)` is the area `w v` (`criterion="area"`) or
+the half perimeter `w + v` (`"perimeter"`, the gravity box's default: two faces of a box seen
+as an L have a right-triangle hull, whose rectangle along the hypotenuse has the same area as
+the one along the legs, twice the triangle's, but a longer perimeter, so only the perimeter
+tells the object's edges). `A` is continuous and its minima lie where a side is collinear with
+an edge of the footprint's convex hull, which a grid cannot hit exactly, so the search is
+coarse to fine:
 `coarse` equally spaced angles, then around each of the `candidates` best of them (distinct
 local basins are kept apart so a near tie elsewhere is not lost), `levels` rounds of
 `2 subdivisions + 1` angles spanning the previous spacing, each round dividing the spacing by
 `subdivisions`. With the defaults (90, 4, 8, 5) the final spacing is
-`(pi/2) / 90 / 8^5 ~ 5e-7` rad, and the area found exceeds the minimum by at most
+`(pi/2) / 90 / 8^5 ~ 5e-7` rad, and the objective found exceeds the minimum by at most
 `|dA/dtheta| * spacing` inside the basin found. All per cluster at once: per-point
 projections `(N, T)` reduced by segment min/max over cluster labels, static shapes throughout.
+
+**Seen faces.** A side of the rectangle at `lo` along axis `a` (outward normal `-a`) is *seen*
+when some camera's footprint `c` lies in front of its line within 60 degrees of the normal,
+`-(c_a - lo) > 0.5 |c - s|` (`s` the side's midpoint; the same with `+a` at `hi`): a face seen
+edge-on, or a side cut by an occluder, is not a face. Depth noise along the rays puts a seen
+face's outermost points a few standard deviations in front of it, so with a `bandwidth` `h`
+the seen side moves to the density mode of the points' coordinates along `a`: mean shift
+`t <- sum_i w_i x_i / sum_i w_i`, `w_i = exp(-(x_i - t)^2 / 2 h^2)`, from the extreme, 12
+steps. It is kept only where the density is a peak, `f(t) > 2 f(t + 3 h)` inwards (a plane
+face, a cylinder's tangent), not for a flat profile (a sphere's side projects uniformly, by
+Archimedes, and keeps its extreme); unseen sides (edges, cuts) keep their extremes.
 
 **Box.** Height from the plane to the cluster's highest point, `H = max_i h(p_i)`; the box's
 bottom face lies on the plane. Axes (columns of `rotation`): the footprint rectangle's longer
 side, its shorter side, `u` (right-handed). Centre `m + e (c_1, c_2) + u H / 2`, `(c_1, c_2)`
-the rectangle's centre.
+the rectangle's centre (after the seen faces' modes). Without `bandwidth` the box holds every
+point of its cluster.
 
 **Known class extents** `(L, W, H_c)` (metres; `L, W` horizontal, `H_c` vertical): the box keeps
 them, the longer of `L, W` along the rectangle's longer side, bottom on the plane. Along each
-footprint axis `a` with visible span `[lo, hi]` (the rectangle's sides), the face at `lo` is
-*seen* when some camera lies in front of its line, `(c_k - m) . a < lo`, the face at `hi`
-when some camera has `(c_k - m) . a > hi`. The visible faces are the near faces, so the box
+footprint axis `a` with visible span `[lo, hi]` (the rectangle's sides, seen faces at their
+modes), the visible faces are the near faces, so the box
 extends away from the cameras: only `lo` seen -> the box spans `[lo, lo + E_a]`; only `hi`
 seen -> `[hi - E_a, hi]`; both or neither (the span is then the object's whole width, or no
 face along `a` faces a camera) -> centred on the span. When `E_a >= hi - lo` the box covers
@@ -69,6 +84,9 @@ __all__ = [
 
 
 _COARSE, _CANDIDATES, _SUBDIVISIONS, _LEVELS = 90, 4, 8, 5  # the search's default sizes
+_SHIFTS = 12  # mean-shift steps of a seen face
+_PEAK = 2.0  # a seen face's density mode is at least this many times the density 3 h inside
+_GRAZING = 0.5  # a face is seen by a camera within 60 degrees of its outward normal
 
 
 def _final_spacing(coarse=_COARSE, subdivisions=_SUBDIVISIONS, levels=_LEVELS) -> float:
@@ -217,6 +235,7 @@ def gravity_boxes(
     extents: Float[ArrayLike, " 3"] | None = None,
     *,
     criterion: str = "perimeter",
+    bandwidth: float | Float[ArrayLike, ""] | None = None,
 ) -> tuple[OrientedBox, Bool[Array, " C"]]:
     """A gravity-aligned box for each label `0..n_labels-1` (module docstring).
 
@@ -230,6 +249,8 @@ def gravity_boxes(
     - `extents`: optional `float[3]` `(L, W, H)` known class extents (metres); `None` fits the
       extents to the points.
     - `criterion`: static, the footprint rectangle's objective, `"perimeter"` or `"area"`.
+    - `bandwidth`: `None` (the sides at the footprint's extremes) or the mean-shift kernel's
+      width `h` (m, traced) for the seen faces (module docstring).
 
     **Returns:** `(boxes, valid)`: `OrientedBox` with leading axis `C` (axes: footprint long
     side, short side, up) and `bool[C]`; invalid slots are zero boxes.
@@ -275,14 +296,67 @@ def gravity_boxes(
     cos, sin = jnp.cos(rect.angle), jnp.sin(rect.angle)
     a1 = cos[:, None] * e1[None, :] + sin[:, None] * e2[None, :]  # (C, 3)
     a2 = -sin[:, None] * e1[None, :] + cos[:, None] * e2[None, :]
-    long_first = rect.extent[:, 0] >= rect.extent[:, 1]
+    axes2 = jnp.stack([a1, a2], axis=1)  # (C, 2, 3)
+    centre2 = rect.center[:, 0:1] * e1[None, :] + rect.center[:, 1:2] * e2[None, :]  # from m
+    half = rect.extent / 2  # (C, 2): the sides at -half and +half along a_1, a_2
+    # camera coordinates along a_1, a_2 relative to the rectangle's centre: a side is seen by
+    # a camera in front of its line
+    cam = (
+        jnp.einsum("kj,caj->cka", cameras, axes2)
+        - jnp.einsum("cj,caj->ca", m + centre2, axes2)[:, None, :]
+    )  # (C, K, 2)
+    # ... and within `acos(_GRAZING)` of its outward normal (a face seen edge-on, or whose
+    # rectangle side is an occluded cut rather than the face, gives no face)
+    other = cam[..., ::-1]  # the coordinate along the side's line
+    out_lo = -(cam + half[:, None, :])
+    out_hi = cam - half[:, None, :]
+    seen_lo = jnp.any(out_lo > _GRAZING * jnp.sqrt(out_lo**2 + other**2), axis=1)
+    seen_hi = jnp.any(out_hi > _GRAZING * jnp.sqrt(out_hi**2 + other**2), axis=1)
+
+    lo, hi = -half, half
+    if bandwidth is not None:
+        # seen faces: from the noisy extreme, mean shift up to the face's density mode
+        h = jnp.asarray(bandwidth, dtype)
+        x = jnp.einsum("nj,naj->na", rel - centre2[own], axes2[own])  # (N, 2)
+        xs = jnp.concatenate([x, x], axis=1)  # (N, 4): lo_1, lo_2, hi_1, hi_2
+        t = jnp.concatenate([lo, hi], axis=1)  # (C, 4)
+        for _ in range(_SHIFTS):
+            wgt = jnp.exp(-0.5 * ((xs - t[own]) / h) ** 2) * w[:, None]
+            num = jax.ops.segment_sum(wgt * xs, seg, n_labels + 1)[:n_labels]
+            den = jax.ops.segment_sum(wgt, seg, n_labels + 1)[:n_labels]
+            t = jnp.where(den > 0, num / jnp.where(den > 0, den, 1), t)
+        # a face is a peak: the density at the mode well above the density `3 h` further in
+        # (a sphere's side, whose projected density is flat, keeps its extreme)
+        inward = jnp.concatenate([jnp.ones_like(lo), -jnp.ones_like(hi)], axis=1) * 3 * h
+
+        def density(at):
+            k = jnp.exp(-0.5 * ((xs - at[own]) / h) ** 2) * w[:, None]
+            return jax.ops.segment_sum(k, seg, n_labels + 1)[:n_labels]
+
+        peaked = density(t) > _PEAK * density(t + inward)
+        lo_m, hi_m = t[:, :2], t[:, 2:]
+        lo = jnp.where(seen_lo & peaked[:, :2], jnp.clip(lo_m, lo, hi), lo)
+        hi = jnp.where(seen_hi & peaked[:, 2:], jnp.clip(hi_m, lo, hi), hi)
+        # a thin footprint whose two seen faces' modes cross keeps its extremes
+        crossed = lo >= hi
+        lo, hi = jnp.where(crossed, -half, lo), jnp.where(crossed, half, hi)
+    mid, span = (lo + hi) / 2, hi - lo
+    centre2 = centre2 + jnp.einsum("ca,caj->cj", mid, axes2)
+
+    long_first = span[:, 0] >= span[:, 1]
     # the longer side first; (a_2, -a_1, u) keeps the frame right-handed
     ax1 = jnp.where(long_first[:, None], a1, a2)
     ax2 = jnp.where(long_first[:, None], a2, -a1)
-    span = jnp.where(long_first[:, None], rect.extent, rect.extent[:, ::-1])  # (C, 2)
-    centre2 = (
-        rect.center[:, 0:1] * e1[None, :] + rect.center[:, 1:2] * e2[None, :]
-    )  # (C, 3), from m
+
+    def ordered(v):  # (C, 2) along (a_1, a_2) -> along (ax1, ax2)
+        return jnp.where(long_first[:, None], v, v[:, ::-1])
+
+    span = ordered(span)
+    seen_lo, seen_hi = ordered(seen_lo), ordered(seen_hi)
+    # (ax1, ax2) = (a_2, -a_1) when swapped: the second axis's sides trade places
+    swap = ~long_first[:, None] & (jnp.arange(2) == 1)[None, :]
+    seen_lo, seen_hi = jnp.where(swap, seen_hi, seen_lo), jnp.where(swap, seen_lo, seen_hi)
+    axes2 = jnp.stack([ax1, ax2], axis=1)
 
     eps = jnp.finfo(dtype).eps
     size = jnp.max(rect.extent, axis=1)
@@ -305,15 +379,7 @@ def gravity_boxes(
         horiz = jnp.stack(
             [jnp.maximum(extents[0], extents[1]), jnp.minimum(extents[0], extents[1])]
         )
-        axes2 = jnp.stack([ax1, ax2], axis=1)  # (C, 2, 3)
-        # camera coordinates along each axis, relative to the rectangle's centre
-        cam = (
-            jnp.einsum("kj,caj->cka", cameras, axes2)
-            - jnp.einsum("cj,caj->ca", m + centre2, axes2)[:, None, :]
-        )  # (C, K, 2)
         half = span / 2
-        seen_lo = jnp.any(cam < -half[:, None, :], axis=1)
-        seen_hi = jnp.any(cam > half[:, None, :], axis=1)
         offset = jnp.where(
             seen_lo & ~seen_hi,
             -half + horiz[None, :] / 2,

@@ -78,6 +78,10 @@ class System2Config(eqx.Module):
       perimeter) or `"area"` (minimum area).
     - `extents`: optional known class extents `(L, W, H)` in metres (traced; gravity box only):
       the boxes keep them and extend away from the cameras.
+    - `faces`: static, where the gravity box puts a footprint side that a camera sees:
+      `"mode"` (the density mode of the points near it, found by mean shift with kernel width
+      `face_bandwidth`, m: the face itself, not its noise's outermost point) or `"extreme"`
+      (the outermost point: the box then holds every point of its cluster).
     """
 
     leaf: float = 0.01
@@ -96,10 +100,14 @@ class System2Config(eqx.Module):
     box: str = eqx.field(static=True, default="gravity")
     footprint: str = eqx.field(static=True, default="perimeter")
     extents: tuple[float, float, float] | Float[Array, " 3"] | None = None
+    faces: str = eqx.field(static=True, default="mode")
+    face_bandwidth: float = 0.03
 
     def __check_init__(self):
         if self.box not in ("gravity", "pca"):
             raise ValueError(f"box must be 'gravity' or 'pca', got {self.box!r}")
+        if self.faces not in ("mode", "extreme"):
+            raise ValueError(f"faces must be 'mode' or 'extreme', got {self.faces!r}")
         if self.footprint not in ("perimeter", "area"):
             raise ValueError(f"footprint must be 'perimeter' or 'area', got {self.footprint!r}")
         if self.extents is not None:
@@ -205,6 +213,7 @@ def _detect(key, cloud: Cloud, index, camera, cameras, config: System2Config) ->
             cameras,
             config.extents,
             criterion=config.footprint,
+            bandwidth=config.face_bandwidth if config.faces == "mode" else None,
         )
         valid = clusters.valid & fitted
     return Detections(
