@@ -376,3 +376,52 @@ def test_system2_fused_gravity_box_uses_both_cameras(x64):
         det = system2_fused(jax.random.key(1), clouds, Ts, config)
         assert int(det.count) == 1
         assert np.linalg.norm(np.asarray(det.boxes.center[0]) - centre) < 0.02
+
+
+def test_seen_faces_at_their_mode_under_depth_noise(x64):
+    """Two faces seen by two cameras with 2 cm depth noise along the rays: the extremes sit
+    about 3 sigma in front of the faces; the faces' density modes put the box on the object."""
+    rng = np.random.default_rng(10)
+    dims = np.array([1.0, 1.0, 1.0])
+    R, _ = box_frame(0.35)
+    centre = np.array([3.0, 0.5, 0.5])
+    cams = np.stack([centre - 4.0 * R[:, 0], centre - 4.0 * R[:, 1]]) * [1, 1, 0] + [0, 0, 0.1]
+    parts = []
+    for cam in cams:
+        p = visible_faces(rng, dims, centre, R, [cam], spacing=0.02, noise=0.0)
+        ray = (p - cam) / np.linalg.norm(p - cam, axis=1, keepdims=True)
+        parts.append(p + ray * rng.normal(0, 0.02, (len(p), 1)))
+    p = np.concatenate(parts)
+    labels = np.zeros(len(p), int)
+    plane = np.array([0, 0, 1.0, 0])
+    extreme, _ = gravity_boxes(p, labels, 1, plane, cams)
+    mode, ok = jax.jit(gravity_boxes, static_argnums=2)(p, labels, 1, plane, cams, bandwidth=0.03)
+    known, _ = gravity_boxes(p, labels, 1, plane, cams, dims, bandwidth=0.03)
+    err = {
+        name: np.linalg.norm(np.asarray(b.center[0])[:2] - centre[:2])
+        for name, b in (("extreme", extreme), ("mode", mode), ("known", known))
+    }
+    assert bool(ok[0])
+    assert err["extreme"] > 0.02  # both near faces' noise tails pull the centre to the cameras
+    assert err["mode"] < 0.01 and err["known"] < 0.01
+    np.testing.assert_allclose(np.asarray(mode.extent[0])[:2], dims[:2], atol=0.02)
+
+
+def test_system2_mosd_mode_boxes_near_extreme_boxes(pcl_dir):
+    """On the real mOSD scan (two boxes on a table) the default boxes (seen faces at their
+    modes) stay within the sensor's noise of the boxes that hold every point."""
+    from pose import load_pcd
+
+    cloud = load_pcd(pcl_dir / "mOSD" / "learn0.pcd")
+    kw = dict(max_distance=2.0, capacity=16384)
+    a = system2(jax.random.key(0), cloud, System2Config(**kw))
+    b = system2(jax.random.key(0), cloud, System2Config(**kw, faces="extreme"))
+    assert int(a.count) == int(b.count) == 2
+    va, vb = np.asarray(a.valid), np.asarray(b.valid)
+    ca, cb = np.asarray(a.boxes.center)[va], np.asarray(b.boxes.center)[vb]
+    assert np.abs(ca - cb).max() < 0.01
+    ea, eb = np.asarray(a.boxes.extent)[va], np.asarray(b.boxes.extent)[vb]
+    assert (ea <= eb + 1e-6).all() and (eb - ea).max() < 0.02
+    up = np.asarray(a.boxes.rotation)[va][:, :, 2]
+    n = np.asarray(a.plane.coefficients[:3])
+    np.testing.assert_allclose(np.abs(up @ n), 1, atol=1e-5)  # up: the table's normal

@@ -37,7 +37,9 @@ def learn0_cloud(pcl_dir):
 
 
 def test_system2_on_mosd_matches_labels(learn0_cloud, learn0):
-    det = system2(jax.random.key(0), learn0_cloud, CONFIG2)
+    # boxes at the footprint's extremes, so that they hold their clusters (checked below)
+    extreme = System2Config(max_distance=2.0, capacity=16384, faces="extreme")
+    det = system2(jax.random.key(0), learn0_cloud, extreme)
     assert int(det.count) == 2 and not bool(det.overflow)
     idx = np.asarray(det.index)
     pred = np.where(idx >= 0, np.asarray(det.labels)[np.maximum(idx, 0)], -1)
