@@ -16,14 +16,22 @@ placements of the second camera are run:
   see (nearly) the same front faces.
 
 **Boxes.** System 2 (`pose.system2_fused`, the clouds fused in the world frame) with three box
-fits: the gravity box (default: up the RANSAC plane's normal, the footprint's minimum-perimeter
-rectangle across, from the plane to the highest point); the gravity box with the class
-extents known (Gazebo's unit shapes: `(1, 1, 1)` m; the box keeps them and extends away from
-the cameras from the faces they see); the PCA box (extremes along the principal axes, the
-thesis' box). From an L-shaped pair of faces the PCA box is turned about 45 degrees from the
-object's edges and its centre pulled towards the cameras; from front faces alone any box fitted
-to the points alone sits half an object in front of the true centre, which only known extents
-undo.
+fits (`pose.footprint` has the maths):
+
+- *gravity box* (the default): up the RANSAC plane's normal, across the footprint's
+  minimum-perimeter rectangle, from the plane to the highest point; a side that a camera sees
+  (within 60 degrees of its normal) sits at the density mode of the points near it, not at
+  the outermost noisy point (depth noise at 4-5 m is 2-3 cm here);
+- *gravity box, class extents known*: Gazebo's unit shapes, `(1, 1, 1)` m for every object
+  (the caller's knowledge of the class, never the scene's ground truth); the box keeps them
+  and extends away from the cameras from the faces they see;
+- *PCA box*: extremes along the cluster's principal axes (the thesis' box).
+
+From an L-shaped pair of faces the PCA box is turned about 45 degrees from the object's edges
+and its centre pulled towards the cameras. A round object seen from one side has a footprint
+of half a disc (three quarters with the quarter-turn pair), so a box fitted to the points
+alone sits up to half a radius in front of its centre; known extents undo it. With two
+cameras a face is a near face when either camera sees it.
 
 **Matching.** Objects and box centres are compared in camera 1's frame (the table's frame).
 All object-box pairs within the gate `GATE` (0.25 m) are taken in order of increasing
