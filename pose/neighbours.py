@@ -147,7 +147,9 @@ def build_grid(
     key = jnp.minimum(key, table_size)
     order = jnp.argsort(key).astype(jnp.int32)
     counts = jnp.zeros((table_size + 1,), jnp.int32).at[key].add(1)
-    lower = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts, dtype=jnp.int32)])
+    # an associative scan: XLA's CPU cumsum of a long array costs about twice as much
+    running = lax.associative_scan(jnp.add, counts)
+    lower = jnp.concatenate([jnp.zeros((1,), jnp.int32), running])
     return Grid(
         order=order,
         xs=x[order],
