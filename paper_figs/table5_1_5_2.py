@@ -51,6 +51,7 @@ def system1_config(
     dims=(0.6, 0.2, 0.2),
     hue=(100.0, 160.0),
     capacity: int = System1Config.capacity,
+    partial_faces: str = "reject",
 ) -> System1Config:
     """System 1's settings for the simulated D435 frames (green bricks by default; the
     default voxel capacity holds a whole 640x480 frame)."""
@@ -65,6 +66,7 @@ def system1_config(
         dims=dims,
         T_base_cam=tuple(map(tuple, np.asarray(T_base_cam).tolist())),
         capacity=capacity,
+        partial_faces=partial_faces,
     )
 
 
@@ -131,9 +133,9 @@ def scenario_frames(out: Path, k: int, quick: bool, n_frames: int | None = None)
     return clouds, (centres, rots, extents), T_bc
 
 
-def evaluate_scenario(out: Path, k: int, quick: bool) -> dict:
+def evaluate_scenario(out: Path, k: int, quick: bool, partial_faces: str = "reject") -> dict:
     clouds, (centres, rots, extents), T_bc = scenario_frames(out, k, quick)
-    cfg = system1_config(T_bc)
+    cfg = system1_config(T_bc, partial_faces=partial_faces)
     frames = [detect_surfaces(c, cfg) for c in clouds]
     poses = jax.tree.map(lambda *x: np.stack(x), *[f.best for f in frames])
     avg = average_poses(poses)
@@ -173,6 +175,7 @@ def evaluate_scenario(out: Path, k: int, quick: bool) -> dict:
 
 def run(quick: bool, out: Path) -> list[Row]:
     results = [evaluate_scenario(out, k, quick) for k in range(1, 6)]
+    placed = [evaluate_scenario(out, k, quick, "visibility") for k in range(1, 6)]
     ok = [r for r in results if r["found"]]
     rows: list[Row] = []
     for r in results:
@@ -247,4 +250,20 @@ def run(quick: bool, out: Path) -> list[Row]:
         fig.tight_layout()
         fig.savefig(out / "table5_1_5_2.png", dpi=120)
         plt.close(fig)
+    done = [r for r in placed if r["found"]]
+    if done:
+        rows.append(
+            Row(
+                "5.1",
+                "partly hidden faces placed from their unoccluded edge: ICP / System 1 (m)",
+                "",
+                f"{np.mean([r['e_icp'] for r in done]):.3f} / "
+                f"{np.mean([r['e_system1'] for r in done]):.3f}",
+                "per scenario System 1 "
+                + ", ".join(f"{r['e_system1']:.3f}" for r in done)
+                + "; faces "
+                + ", ".join(f"{r['width']:.2f}x{r['height']:.2f}" for r in done)
+                + " (partial_faces='visibility'; ICP fits the same surface)",
+            )
+        )
     return rows

@@ -103,7 +103,7 @@ def run(quick: bool, out: Path) -> list[Row]:
     h, w = SIZE[False]
     sc = coloured_piles(height=h, width=w, per_pile=RING)
     q = ps.settled_qpos(out, sc, 20)
-    rows, full_err, own_err, part_err = [], [], [], []
+    rows, full_err, own_err, part_err, vis_err = [], [], [], [], []
     extents = np.asarray(sc.model.extents)
     for pile in range(3):
         dims = tuple(float(x) for x in BRICK_EXTENTS[pile])
@@ -185,6 +185,20 @@ def run(quick: bool, out: Path) -> list[Row]:
                     own_err.append(abs(lam[i, 0] / lam[i, 1] - (a / b) ** 2) / (a / b) ** 2)
                 else:
                     own_err.append(np.inf)
+                # System 1 that also places partly hidden faces: its choice against (L/H)^2
+                vis = detect_surfaces(
+                    cloud,
+                    system1_config(T_bc, dims=dims, hue=HUES[pile], partial_faces="visibility"),
+                )
+                if bool(vis.best.found):
+                    i = int(vis.best.index)
+                    wd, ht = float(vis.best.width), float(vis.best.height)
+                    lv = np.asarray(vis.surfaces.frames.eigenvalues)[i]
+                    hidden = bool(vis.surfaces.placed[i])
+                    a, b = (L, H) if hidden or wd > 1.5 * ht else (dims[1], dims[2])
+                    vis_err.append((abs(lv[0] / lv[1] - (a / b) ** 2) / (a / b) ** 2, hidden))
+                else:
+                    vis_err.append((np.inf, False))
                 # partial-occlusion test: the visible rectangle's own ratio
                 for i in np.nonzero(np.asarray(s.partial))[0]:
                     wd, ht = float(s.width[i]), float(s.height[i])
@@ -219,6 +233,18 @@ def run(quick: bool, out: Path) -> list[Row]:
             "",
             f"{int(np.sum(own <= 0.10))} of {len(own)}",
             "no ground truth: partly hidden faces count; end faces against (W/H)^2 = 1",
+        )
+    )
+    ve = np.asarray([e for e, _ in vis_err])
+    n_hidden = sum(h for _, h in vis_err)
+    rows.append(
+        Row(
+            "5.4",
+            "thesis' views, System 1 placing partly hidden faces: best within 10 % of its face's",
+            "",
+            f"{int(np.sum(ve <= 0.10))} of {len(ve)}",
+            f"{n_hidden} of them partly hidden (their visible part is shorter than L, so their "
+            "ratio is below (L/H)^2)",
         )
     )
     rows.append(

@@ -24,8 +24,10 @@ Interpretations where the thesis leaves a choice (all options in `System1Config`
 - Rectangle test: a surface matches a model face `(a, b)`, `a >= b`, when `|w - a| <= tol a`
   and `|h - b| <= tol b` (the closest match wins). A partly hidden face is not a rectangle:
   the centre of its visible part is not its centre, and nothing in one view says which end
-  is hidden. Surfaces with one matching edge and the other short are flagged `partial` and
-  left out of the selection.
+  is hidden. Surfaces with one matching edge and the other short are flagged `partial`; they
+  are left out of the selection, or (`partial_faces="visibility"`) placed from the end that
+  the camera's rays show to be a real edge (rays through the strip past it see what lies
+  behind the face plane) while past the other end an occluder hides the rest.
 - Score inputs: `d` is the distance of the surface centroid from the origin of the robot's base
   (global) frame, `a` the angle between the surface normal and that frame's horizontal plane
   (0 for a vertical face, pi/2 for a horizontal one), `ptc` the surface's point count, with
@@ -91,9 +93,12 @@ class System1Config(eqx.Module):
     PCA mean along the PCA axes, the mean being the face centre). Scores (eq. 5.22):
     `d0, d_scale, a0, a_scale, n0, n_scale`, `score_range` (`"unit"`: each sigmoid mapped
     affinely from `(-1, 1)` to `(0, 1)` before the product, eq. 5.23; `"signed"`: eq. 5.22
-    as printed), `T_base_cam` (camera-to-base 4x4). Capacities: `capacity` (voxel slots;
-    the default holds a full 640x480 frame at 1 cm voxels), `max_segments`, `max_iterations`
-    (label-propagation rounds), `max_candidates`.
+    as printed), `T_base_cam` (camera-to-base 4x4). Partly hidden faces: `partial_faces`
+    (`"reject"`: left out; `"visibility"`: the best `max_partial` are placed from their
+    unoccluded edge by the camera rays of the raw cloud, `_place_partial`, with
+    `visibility_margin` (m), `max_seen_through` (share of rays) and `min_rays`).
+    Capacities: `capacity` (voxel slots; the default holds a full 640x480 frame at 1 cm
+    voxels), `max_segments`, `max_iterations` (label-propagation rounds), `max_candidates`.
     """
 
     leaf: float = 0.01
@@ -116,11 +121,16 @@ class System1Config(eqx.Module):
     n0: float = 1000.0
     n_scale: float = 20000.0
     T_base_cam: tuple = tuple(map(tuple, np.eye(4).tolist()))
+    visibility_margin: float = 0.02
+    max_seen_through: float = 0.1
+    min_rays: int = 10
     use_hue: bool = eqx.field(static=True, default=False)
     n_neighbours: int = eqx.field(static=True, default=30)
     neighbours: str = eqx.field(static=True, default="knn")
     extents: str = eqx.field(static=True, default="box")
     box_angles: int = eqx.field(static=True, default=45)
+    partial_faces: str = eqx.field(static=True, default="reject")
+    max_partial: int = eqx.field(static=True, default=4)
     score_range: str = eqx.field(static=True, default="unit")
     min_segment_size: int = eqx.field(static=True, default=50)
     capacity: int = eqx.field(static=True, default=131072)
@@ -139,9 +149,13 @@ class Surfaces(eqx.Module):
     plane through the PCA mean), `count` (points), `is_rectangle` (the edge lengths match a
     model face `(a, b)`: `|w - a| <= tol a` and `|h - b| <= tol b`), `partial` (not a
     rectangle, but one edge matches a model edge and the other is shorter than its model
-    edge by more than `tol`: a face that may be partly hidden), `depth` (the model dimension
-    behind the matched face), `scores` (`float[C, 4]`: `s_d, s_theta, s_N, s_f`), `valid` (a
-    segment with at least `min_surface_points` points and a valid PCA frame).
+    edge by more than `tol`: a face that may be partly hidden), `short_axis` (0: x, 1: y) and
+    `short_model` (m) of a partial surface (its short extent and the model edge it stands
+    for), `placed` (a partial surface whose face centre was placed from its unoccluded edge,
+    `partial_faces="visibility"`; it then counts as a rectangle in the selection), `depth`
+    (the model dimension behind the matched face), `scores` (`float[C, 4]`: `s_d, s_theta,
+    s_N, s_f`), `valid` (a segment with at least `min_surface_points` points and a valid PCA
+    frame).
     """
 
     frames: PCAFrame
@@ -153,6 +167,9 @@ class Surfaces(eqx.Module):
     count: Int[Array, " C"]
     is_rectangle: Bool[Array, " C"]
     partial: Bool[Array, " C"]
+    short_axis: Int[Array, " C"]
+    short_model: Float[Array, " C"]
+    placed: Bool[Array, " C"]
     depth: Float[Array, " C"]
     scores: Float[Array, "C 4"]
     valid: Bool[Array, " C"]
@@ -278,13 +295,26 @@ def _surfaces(points, labels, config: System1Config) -> Surfaces:
     w, h = width[:, None], height[:, None]
     err_w, err_h = jnp.abs(w - a) / a, jnp.abs(h - b) / b
     match = (err_w <= tol) & (err_h <= tol)
-    # a partly hidden face keeps one full-length edge; the other is short
-    part = ((err_w <= tol) & (h < (1 - tol) * b)) | ((err_h <= tol) & (w < (1 - tol) * a))
-    part = part | ((jnp.abs(w - b) <= tol * b) & (h < (1 - tol) * a))
+    # a partly hidden face keeps one full-length edge; the other is short. Cases (the short
+    # surface axis, the model edge it should have): a long face cut along x (x, a); cut
+    # along y (y, b); cut along its long edge to less than its short one (y, a)
+    cases = jnp.stack(
+        [
+            (err_h <= tol) & (w < (1 - tol) * a),
+            (err_w <= tol) & (h < (1 - tol) * b),
+            (jnp.abs(w - b) <= tol * b) & (h < (1 - tol) * a),
+        ],
+        axis=1,
+    )  # (C, 3 cases, F faces)
+    n_faces = faces.shape[0]
+    first = jnp.argmax(cases.reshape(c, -1), axis=1)
+    case, face_p = first // n_faces, first % n_faces
+    short_axis = jnp.asarray([0, 1, 1])[case]
+    short_model = jnp.where(case == 1, faces[face_p, 1], faces[face_p, 0])
     # the closest of the matching faces (faces of equal size give the same depth)
     cost = jnp.where(match, err_w + err_h, jnp.inf)
     is_rect = jnp.any(match, axis=1)
-    depth = depths[jnp.argmin(cost, axis=1)]
+    depth = jnp.where(is_rect, depths[jnp.argmin(cost, axis=1)], depths[face_p])
     T = jnp.asarray(config.T_base_cam, dtype)
     centroid_base = frames.mean @ T[:3, :3].T + T[:3, 3][None, :]
     normal_base = jnp.einsum("ij,cj->ci", T[:3, :3], frames.axes[:, :, 2])
@@ -315,15 +345,130 @@ def _surfaces(points, labels, config: System1Config) -> Surfaces:
         centre=centre,
         count=frames.count,
         is_rectangle=is_rect & valid,
-        partial=jnp.any(part, axis=1) & ~is_rect & valid,
+        partial=jnp.any(cases, axis=(1, 2)) & ~is_rect & valid,
+        short_axis=short_axis,
+        short_model=short_model,
+        placed=jnp.zeros((c,), bool),
         depth=depth,
         scores=scores,
         valid=valid,
     )
 
 
+def _place_partial(
+    raw: Cloud, points, labels, surfaces: Surfaces, config: System1Config
+) -> Surfaces:
+    """Place the best `max_partial` partial surfaces from their unoccluded edge.
+
+    A partial surface (visible extent `[lo, hi]` along its short axis `k`, model edge `m`) is
+    the face `[lo, lo + m]` or `[hi - m, hi]`: it continues, hidden, past one end. Each camera
+    ray `p` (a return of the raw cloud, camera at the origin) meets the face plane `n . x =
+    n . c` at `t p` with `t = (n . c) / (n . p)`; when that point lies in a hypothesised hidden
+    strip (in-plane coordinates past the end by more than `visibility_margin`, within the
+    other axis' extent), the return tells: `p` behind the plane (`(1 - t) |p| > margin`, the
+    ray went through where the face would be) refutes the strip; `p` in front (an occluder)
+    is consistent. A side is the hidden one when each side has at least `min_rays` decided
+    rays (in front of or behind the plane; rays without a return decide nothing), at most
+    `max_seen_through` of this side's see through and more than half of the other side's do;
+    the face centre is then placed `m / 2` in from the unoccluded end.
+    Both sides hidden or both refuted: the face stays unplaced (ambiguous, or not the model).
+    The face's in-plane axes are first turned (within 10 degrees, in steps of 0.25) to the
+    least extent across its full-length edges.
+
+    **Arguments:** `raw` (the frame's cloud before any filter), `points`, `labels` (the voxels
+    and their surface labels), `surfaces`, `config`.
+
+    **Returns:** `surfaces` with `placed`, `centre` and `frames.axes` set for placed faces.
+    """
+    k_top = min(config.max_partial, surfaces.valid.shape[0])
+    dtype = surfaces.centre.dtype
+    score = jnp.where(surfaces.partial, surfaces.scores[:, 3], -jnp.inf)
+    cand = jnp.argsort(-score)[:k_top]
+    p = raw.points.astype(dtype)
+    ok_p = raw.valid & jnp.all(jnp.isfinite(p), axis=1)
+    p = jnp.where(ok_p[:, None], p, 0)
+    rng = jnp.linalg.norm(p, axis=1)
+    margin = jnp.asarray(config.visibility_margin, dtype)
+
+    # the least-area box is within a few degrees of the face's edges: search +-10 degrees
+    # finely (a 1 degree tilt moves a centre placed 0.3 m along the face by 5 mm)
+    theta = jnp.linspace(-jnp.pi / 18, jnp.pi / 18, 81, dtype=dtype)
+
+    def one(i):
+        R0 = surfaces.frames.axes[i]
+        c = surfaces.frames.mean[i]
+        k = surfaces.short_axis[i]
+        # the cut face's box: turned so that its extent across the full-length edges (two
+        # parallel visible lines) is least, which aligns it with the face whatever the angle
+        # of the occluder's outline (the least-area box of such a cut need not be)
+        mine = labels == i
+        loc = (points - c[None, :]) @ R0[:, :2]
+
+        def extent(th):
+            cs, sn = jnp.cos(th), jnp.sin(th)
+            v = jnp.where(k == 0, cs * loc[:, 1] - sn * loc[:, 0], cs * loc[:, 0] + sn * loc[:, 1])
+            return jnp.max(jnp.where(mine, v, -jnp.inf)) - jnp.min(jnp.where(mine, v, jnp.inf))
+
+        th = theta[jnp.argmin(jax.lax.map(extent, theta))]
+        cs, sn = jnp.cos(th), jnp.sin(th)
+        R = jnp.stack([cs * R0[:, 0] + sn * R0[:, 1], cs * R0[:, 1] - sn * R0[:, 0], R0[:, 2]], 1)
+        u_own = (points - c[None, :]) @ R[:, :2]
+        lo = jnp.min(jnp.where(mine[:, None], u_own, jnp.inf), axis=0)
+        hi = jnp.max(jnp.where(mine[:, None], u_own, -jnp.inf), axis=0)
+        n = R[:, 2]
+        dn = p @ n
+        t = jnp.where(dn > 0, (n @ c) / jnp.where(dn > 0, dn, 1), -1.0)
+        u = (t[:, None] * p - c[None, :]) @ R  # (N, 3) in the surface frame
+        uk = jnp.where(k == 0, u[:, 0], u[:, 1])
+        uj = jnp.where(k == 0, u[:, 1], u[:, 0])
+        lo_k, hi_k = jnp.where(k == 0, lo[0], lo[1]), jnp.where(k == 0, hi[0], hi[1])
+        lo_j, hi_j = jnp.where(k == 0, lo[1], lo[0]), jnp.where(k == 0, hi[1], hi[0])
+        m = surfaces.short_model[i]
+        across = ok_p & (t > 0) & (uj >= lo_j) & (uj <= hi_j)
+        behind = (1 - t) * rng > margin
+        front = (t - 1) * rng > margin
+        up = across & (uk > hi_k + margin) & (uk <= lo_k + m)
+        down = across & (uk < lo_k - margin) & (uk >= hi_k - m)
+
+        def refuted(strip):
+            seen = jnp.sum(strip & behind)
+            decided = seen + jnp.sum(strip & front)
+            return seen, decided
+
+        s_up, d_up = refuted(up)
+        s_dn, d_dn = refuted(down)
+        frac_up = s_up / jnp.maximum(d_up, 1)
+        frac_dn = s_dn / jnp.maximum(d_dn, 1)
+        hidden_up = (frac_up <= config.max_seen_through) & (frac_dn > 0.5)
+        hidden_dn = (frac_dn <= config.max_seen_through) & (frac_up > 0.5)
+        # both sides need evidence: an occluder's returns on the hidden one (a hole in the
+        # data is no evidence), returns behind the plane on the other
+        enough = (d_up >= config.min_rays) & (d_dn >= config.min_rays)
+        hidden_up &= enough
+        hidden_dn &= enough
+        centre_k = jnp.where(hidden_up, lo_k + m / 2, hi_k - m / 2)
+        centre_j = (lo_j + hi_j) / 2
+        off = jnp.where(k == 0, jnp.stack([centre_k, centre_j]), jnp.stack([centre_j, centre_k]))
+        placed = surfaces.partial[i] & (hidden_up ^ hidden_dn)
+        return placed, c + R[:, :2] @ off, R
+
+    placed, centre, axes = jax.lax.map(one, cand)
+    keep = placed[:, None]
+    return eqx.tree_at(
+        lambda s: (s.placed, s.centre, s.frames.axes),
+        surfaces,
+        (
+            surfaces.placed.at[cand].set(placed),
+            surfaces.centre.at[cand].set(jnp.where(keep, centre, surfaces.centre[cand])),
+            surfaces.frames.axes.at[cand].set(
+                jnp.where(keep[:, :, None], axes, surfaces.frames.axes[cand])
+            ),
+        ),
+    )
+
+
 def _best(surfaces: Surfaces, degraded) -> FramePose:
-    ok = surfaces.is_rectangle
+    ok = surfaces.is_rectangle | surfaces.placed
     score = jnp.where(ok, surfaces.scores[:, 3], -jnp.inf)
     i = jnp.argmax(score)
     found = jnp.any(ok)
@@ -401,6 +546,12 @@ def _detect_surfaces(cloud: Cloud, config: System1Config) -> System1Frame:
     )
     labels = jnp.where(segments.labels < config.max_segments, segments.labels, -1)
     surfaces = _surfaces(c.points, labels, config)
+    if config.partial_faces == "visibility":
+        surfaces = _place_partial(cloud, c.points, labels, surfaces, config)
+    elif config.partial_faces != "reject":
+        raise ValueError(
+            f"partial_faces must be 'reject' or 'visibility', got {config.partial_faces!r}"
+        )
     overflow = c.overflow | normals.overflow | nb.overflow
     c = eqx.tree_at(lambda x: x.overflow, c, overflow)
     degraded = overflow | ~segments.converged

@@ -153,6 +153,65 @@ def test_partly_hidden_face_is_not_a_rectangle():
     np.testing.assert_allclose(np.asarray(best.object_centre), centre, atol=0.012)
 
 
+def _ray_cast(boxes, h=240, w=320, f=300.0, noise=0.001, rng=None, dtype=np.float64):
+    """An organised cloud of oriented boxes `(centre, R, size, colour)` seen by a pinhole
+    camera at the origin (OpenCV axes): the nearest hit per pixel, range noise `noise` m."""
+    v, u = np.mgrid[0:h, 0:w]
+    d = np.stack([(u - w / 2) / f, (v - h / 2) / f, np.ones((h, w))], -1).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    best = np.full(len(d), np.inf)
+    col = np.zeros((len(d), 3))
+    for centre, R, size, colour in boxes:
+        o, dl = -np.asarray(centre) @ R, d @ R
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-np.asarray(size) / 2 - o) / dl, (np.asarray(size) / 2 - o) / dl
+        near = np.nanmax(np.minimum(t1, t2), axis=1)
+        far = np.nanmin(np.maximum(t1, t2), axis=1)
+        t = np.where((far >= near) & (near > 0), near, np.inf)
+        closer = t < best
+        best = np.where(closer, t, best)
+        col[closer] = colour
+    best = best + (rng.normal(0, noise, best.shape) if rng is not None else 0)
+    p = d * best[:, None]
+    p[~np.isfinite(best)] = np.nan
+    return make_cloud(p.astype(dtype), col.astype(dtype), image_shape=(h, w))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_partly_hidden_face_placed_by_its_unoccluded_edge(dtype, side):
+    # a grey box in front hides one end of the brick (a third of its long face); a wall
+    # behind. Rejected, nothing is found; placed from the unoccluded edge, the centre is
+    # right (the visible part's centre is 0.1 m off)
+    rng = np.random.default_rng(8)
+    R = Rotation.from_rotvec([0, 0.5 * side, 0]).as_matrix()
+    R = R @ Rotation.from_rotvec([0.4, 0, 0]).as_matrix()
+    centre = np.array([0.0, 0.05, 1.6])
+    grey = (0.5, 0.5, 0.5)
+    scene = [
+        (centre, R, DIMS, GREEN),
+        (np.array([0.215 * side, 0.05, 1.0]), np.eye(3), [0.37, 0.6, 0.1], grey),
+        (np.array([0.0, 0.0, 3.0]), np.eye(3), [6.0, 6.0, 0.05], grey),
+    ]
+    cloud = _ray_cast(scene, rng=rng, dtype=dtype)
+    rejected = detect_surfaces(cloud, CONFIG)
+    assert not bool(rejected.best.found) and bool(np.asarray(rejected.surfaces.partial).any())
+    frame = detect_surfaces(cloud, dataclasses.replace(CONFIG, partial_faces="visibility"))
+    best = frame.best
+    assert bool(best.found) and bool(frame.surfaces.placed[int(best.index)])
+    assert float(best.width) == pytest.approx(0.4, abs=0.03)  # the visible extent
+    np.testing.assert_allclose(np.asarray(best.object_centre), centre, atol=0.012)
+    assert np.linalg.norm(np.asarray(best.centroid) + 0.1 * R[:, 2] - centre) > 0.07
+    # the same scene without the occluder's returns (a hole, not an occluder): undecided
+    p = np.asarray(cloud.points)
+    grey_near = np.all(np.asarray(cloud.colors) == np.float32(0.5), axis=1) & (p[:, 2] < 2)
+    holed = make_cloud(
+        np.where(grey_near[:, None], np.nan, p), np.asarray(cloud.colors), image_shape=(240, 320)
+    )
+    none = detect_surfaces(holed, dataclasses.replace(CONFIG, partial_faces="visibility"))
+    assert not bool(none.best.found)
+
+
 def test_scores_rank_in_the_unit_range():
     # eq. 5.22's sigmoids mapped to (0, 1): the product of two poor scores is not a good one
     rng = np.random.default_rng(2)
