@@ -277,10 +277,20 @@ def _pack_slots(mask, width: int):
     """Flat destination `q * width + k` of the `k`-th set entry of each row of `mask` (`k <
     width`), `Q * width` (dropped) for the others: the set entries packed in column order.
 
-    The running count is an associative scan (`log2 C` shifted adds): XLA's CPU `cumsum`
-    along a short row costs an order of magnitude more."""
-    q = mask.shape[0]
-    rank = lax.associative_scan(jnp.add, mask.astype(jnp.int32), axis=1) - 1
+    The rank of an entry among its row's set entries, by bit counting: the row's mask as
+    32-bit words `w`, and for column `32 a + b` the rank `sum_{a' < a} popcount(w_a') +
+    popcount(w_a & (2^b - 1))`. All elementwise (XLA's CPU `cumsum` along a short row costs
+    several times as much)."""
+    q, c = mask.shape
+    words = -(-c // 32)
+    m = jnp.pad(mask, ((0, 0), (0, 32 * words - c))).reshape(q, words, 32)
+    shift = jnp.arange(32, dtype=jnp.uint32)
+    w = jnp.sum(m.astype(jnp.uint32) << shift, axis=2, dtype=jnp.uint32)  # disjoint bits
+    pc = lax.population_count(w).astype(jnp.int32)
+    before = jnp.cumsum(pc, axis=1) - pc  # set entries in the row's earlier words
+    below = (jnp.uint32(1) << shift) - jnp.uint32(1)
+    rank = before[:, :, None] + lax.population_count(w[:, :, None] & below).astype(jnp.int32)
+    rank = rank.reshape(q, 32 * words)[:, :c]
     row = jnp.arange(q, dtype=jnp.int32)[:, None] * width
     return jnp.where(mask & (rank < width), row + rank, q * width)
 
