@@ -108,6 +108,127 @@ def bench_system2(args, repeats):
     return rows
 
 
+def bench_system2_stages(args, repeats):
+    """System 2's stages one at a time on each scan (ours jitted per stage, inputs on the
+    device, outputs left there), next to Open3D's stages of `open3d_system2`; and the whole
+    pipeline with PCA boxes, to separate the box fit from the rest."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import open3d as o3d
+
+    from paper_figs.system2_mosd import CONFIG as cfg
+    from pose import load_pcd, system2
+    from pose.cloud import select
+    from pose.clustering import euclidean_clusters
+    from pose.filters import distance_filter
+    from pose.io import read_pcd
+    from pose.ransac import ransac_plane
+    from pose.system2 import camera_side
+    from pose.voxel import voxel_downsample
+
+    pca_cfg = dataclasses.replace(cfg, box="pca") if hasattr(cfg, "box") else cfg
+    names = ("learn0", "test0") if args.quick else ("learn0", "learn5", "learn17", "test0")
+    f_vox = jax.jit(
+        lambda c: (
+            voxel_downsample(
+                distance_filter(c, cfg.max_distance), cfg.leaf, capacity=cfg.capacity
+            ).cloud
+        )
+    )
+    f_plane = jax.jit(
+        lambda k, c: ransac_plane(
+            k,
+            c,
+            cfg.ransac_threshold,
+            max_iterations=cfg.ransac_iterations,
+            probability=cfg.probability,
+        )
+    )
+
+    def side_clusters(c, plane):
+        camera = jnp.zeros(3, c.points.dtype)
+        above = c.valid & ~plane.inliers & camera_side(c.points, plane.coefficients, camera)
+        objects = select(c, above & plane.success)
+        return euclidean_clusters(
+            objects,
+            cfg.cluster_tolerance,
+            min_size=cfg.min_cluster_size,
+            max_size=cfg.max_cluster_size,
+            max_clusters=cfg.max_clusters,
+            max_neighbours=cfg.max_neighbours,
+            max_candidates=cfg.max_candidates,
+            slots=cfg.cluster_slots,
+        )
+
+    f_cl = jax.jit(side_clusters)
+    rows = []
+    for name in names:
+        path = args.data_dir / "pcl_data" / "mOSD" / f"{name}.pcd"
+        cloud = jax.device_put(load_pcd(path))
+        key = jax.random.key(0)
+        pts = read_pcd(path).points
+        pts = pts[np.isfinite(pts).all(1)].astype(np.float64)
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        v = pc.voxel_down_sample(cfg.leaf)
+        _, inl = v.segment_plane(cfg.ransac_threshold, 3, 1000)
+        rest = v.select_by_index(inl, invert=True)
+        lab = np.asarray(rest.cluster_dbscan(cfg.cluster_tolerance, 1))
+        o3d_kept = sum((lab == c).sum() >= cfg.min_cluster_size for c in range(lab.max() + 1))
+
+        def obbs(rest=rest, lab=lab):
+            for c in range(lab.max() + 1):
+                idx = np.flatnonzero(lab == c)
+                if len(idx) >= cfg.min_cluster_size:
+                    rest.select_by_index(idx).get_oriented_bounding_box()
+
+        vox = jax.block_until_ready(f_vox(cloud))
+        plane = jax.block_until_ready(f_plane(key, vox))
+        cl = jax.block_until_ready(f_cl(vox, plane))
+        det = jax.block_until_ready(system2(key, cloud, pca_cfg))
+        stages = [
+            (
+                "distance filter + voxel grid",
+                lambda: jax.block_until_ready(f_vox(cloud)),  # noqa: B023
+                lambda: pc.voxel_down_sample(cfg.leaf),  # noqa: B023
+                f"{int(vox.valid.sum())} / {len(v.points)} voxels",
+            ),
+            (
+                "RANSAC plane",
+                lambda: jax.block_until_ready(f_plane(key, vox)),  # noqa: B023
+                lambda: v.segment_plane(cfg.ransac_threshold, 3, 1000),  # noqa: B023
+                f"{int(plane.n_inliers)} / {len(inl)} inliers",
+            ),
+            (
+                "camera side + clusters",
+                lambda: jax.block_until_ready(f_cl(vox, plane)),  # noqa: B023
+                lambda: v.select_by_index(inl, invert=True).cluster_dbscan(  # noqa: B023
+                    cfg.cluster_tolerance, 1
+                ),
+                f"{int(cl.count)} / {o3d_kept} clusters of >= {cfg.min_cluster_size} points",
+            ),
+            ("boxes", None, obbs, "Open3D get_oriented_bounding_box per cluster"),
+            (
+                "whole pipeline, PCA boxes",
+                lambda: jax.block_until_ready(system2(key, cloud, pca_cfg)),  # noqa: B023
+                lambda: open3d_system2(pts),  # noqa: B023
+                f"{int(det.count)} boxes",
+            ),
+        ]
+        for stage, ours, peer, note in stages:
+            row = {"case": f"System 2 {name}: {stage}", "note": note}
+            if ours is not None:
+                row["ours_ms"] = 1e3 * median_time(ours, repeats)
+            row["open3d_ms"] = 1e3 * median_time(peer, repeats)
+            if ours is not None:
+                row["ratio"] = row["open3d_ms"] / row["ours_ms"]
+            print_row(row)
+            rows.append(row)
+    return rows
+
+
 def system1_tutorial_config():
     import numpy as np
 
@@ -449,6 +570,7 @@ def main(argv=None):
     print(f"\n{'case':46s} {'ours ms':>10s} {'in jit ms':>10s} {'peer ms':>10s} {'peer/ours':>8s}")
     rows = (
         bench_system2(args, repeats)
+        + ([] if args.skip_open3d else bench_system2_stages(args, repeats))
         + bench_system1(args, repeats)
         + ([] if args.skip_open3d else bench_system1_front_end(args, repeats))
         + bench_region_growing(args, repeats)
