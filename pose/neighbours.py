@@ -285,11 +285,13 @@ def _pack_slots(mask, width: int):
     words = -(-c // 32)
     m = jnp.pad(mask, ((0, 0), (0, 32 * words - c))).reshape(q, words, 32)
     shift = jnp.arange(32, dtype=jnp.uint32)
-    w = jnp.sum(m.astype(jnp.uint32) << shift, axis=2, dtype=jnp.uint32)  # disjoint bits
+    # a word's bits are disjoint: their sum is their OR
+    w = jnp.sum(m.astype(jnp.uint32) << shift[None, None, :], axis=2, dtype=jnp.uint32)
     pc = lax.population_count(w).astype(jnp.int32)
     before = jnp.cumsum(pc, axis=1) - pc  # set entries in the row's earlier words
     below = (jnp.uint32(1) << shift) - jnp.uint32(1)
-    rank = before[:, :, None] + lax.population_count(w[:, :, None] & below).astype(jnp.int32)
+    ranked = lax.population_count(w[:, :, None] & below[None, None, :]).astype(jnp.int32)
+    rank = before[:, :, None] + ranked
     rank = rank.reshape(q, 32 * words)[:, :c]
     row = jnp.arange(q, dtype=jnp.int32)[:, None] * width
     return jnp.where(mask & (rank < width), row + rank, q * width)
