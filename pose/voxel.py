@@ -204,29 +204,27 @@ def _voxel_downsample(cloud: Cloud, leaf, capacity: int, grid: str, min_points: 
     room = min(capacity, n) if min_points == 1 else n
     table_size = 1 << max(10, (max(2 * room, min(4 * room, 2**17)) - 1).bit_length())
     table, slot, placed = _hash_slots(key, cloud.valid, table_size)
-    # one scatter-add of the rows (x, y, z, 1, r, g, b, 0) into the table's slots gives the
-    # sums and counts of every voxel (one pass over N; the rest is table-sized). Counts
+    # scatter-adds of the rows (x, y, z, 1) and (r, g, b, 0) into the table's slots give the
+    # sums and counts of every voxel (passes over N; the rest is table-sized). Four-wide rows
+    # scatter fastest on the CPU (faster than 3 or 8 wide, or one column at a time). Counts
     # accumulate in float: exact while a voxel holds fewer than 2**24 points (N < 2**24).
     dtype = cloud.points.dtype
-    ones = jnp.ones((n, 1), dtype)
-    rows = [cloud.points, ones, cloud.colors.astype(dtype), jnp.zeros((n, 1), dtype)]
-    if n >= 2**24:
-        rows = rows[:1] + rows[2:]
+    target = jnp.where(placed, slot, table_size)
+    ones, zeros = jnp.ones((n, 1), dtype), jnp.zeros((n, 1), dtype)
     sums = (
-        jnp.zeros((table_size, 8 if n < 2**24 else 7), dtype)
-        .at[jnp.where(placed, slot, table_size)]
-        .add(jnp.concatenate(rows, axis=1), mode="drop")
+        jnp.zeros((table_size, 4), dtype)
+        .at[target]
+        .add(jnp.concatenate([cloud.points, ones], axis=1), mode="drop")
     )
+    colour_sums = (
+        jnp.zeros((table_size, 4), dtype)
+        .at[target]
+        .add(jnp.concatenate([cloud.colors.astype(dtype), zeros], axis=1), mode="drop")
+    )[:, :3]
     if n < 2**24:
         per_slot = sums[:, 3].astype(jnp.int32)
-        colour_sums = sums[:, 4:7]
     else:
-        per_slot = (
-            jnp.zeros((table_size,), jnp.int32)
-            .at[jnp.where(placed, slot, table_size)]
-            .add(1, mode="drop")
-        )
-        colour_sums = sums[:, 3:6]
+        per_slot = jnp.zeros((table_size,), jnp.int32).at[target].add(1, mode="drop")
     keep = (table != big) & (per_slot >= max(min_points, 1))
     n_kept = jnp.sum(keep, dtype=jnp.int32)
     # the kept voxels in increasing key (PCL's output order): gather the first `capacity`
