@@ -80,9 +80,11 @@ _BASE = dict(
     capacity=32768,
     max_clusters=64,
 )
+# the ground's depth noise at 4-5 m (2-3 cm) leaves points up to about 5 cm above the plane
+_GRAVITY = dict(footprint_min_height=0.05)
 ARMS = {
-    "gravity box": System2Config(**_BASE),
-    "gravity box, class extents known": System2Config(**_BASE, extents=UNIT_EXTENTS),
+    "gravity box": System2Config(**_BASE, **_GRAVITY),
+    "gravity box, class extents known": System2Config(**_BASE, **_GRAVITY, extents=UNIT_EXTENTS),
     "PCA box": System2Config(**_BASE, box="pca"),
 }
 PLACEMENTS = {"quarter turn": True, "side by side": False}

@@ -6,7 +6,8 @@ is the plane's normal turned to the cameras' side, `u = sigma n` with
 is a point's height above the plane, positive where the cameras are). With `(e_1, e_2)` an
 orthonormal basis of the plane (`e_1 x e_2 = u`), a point's footprint is
 `q = ((p - m) . e_1, (p - m) . e_2)`, `m` the projection of its cluster's mean on the plane
-(centring keeps float32 coordinates small).
+(centring keeps float32 coordinates small); the cluster's footprint is that of its points with
+`h >= min_height` (default 0: all).
 
 **Footprint rectangle.** For an angle `theta` in `[0, pi/2)` the rectangle with axes
 `a_1 = (cos theta, sin theta)`, `a_2 = (-sin theta, cos theta)` spans the extremes of `q . a_1`
@@ -54,7 +55,8 @@ the visible points; a span wider than the class extent (a bigger object, noise) 
 covered and the box is centred on it. With several cameras this is the union of what each
 sees: a face is near if any camera sees it.
 
-**Masked results** (`valid = False`, box zeros, never NaN): a label with no point; non-finite
+**Masked results** (`valid = False`, box zeros, never NaN): a label with no point, or none
+at least `min_height` above the plane (the footprint's points); non-finite
 points (ignored, as if unlabelled); a cluster whose highest point is not above the plane; a
 degenerate footprint (one point, or collinear points: the rectangle's shorter side below
 `(1024 eps + 8 delta) s`, `delta` the search's last angle spacing and `s` the footprint's
@@ -236,6 +238,7 @@ def gravity_boxes(
     *,
     criterion: str = "perimeter",
     bandwidth: float | Float[ArrayLike, ""] | None = None,
+    min_height: float | Float[ArrayLike, ""] = 0.0,
 ) -> tuple[OrientedBox, Bool[Array, " C"]]:
     """A gravity-aligned box for each label `0..n_labels-1` (module docstring).
 
@@ -251,6 +254,8 @@ def gravity_boxes(
     - `criterion`: static, the footprint rectangle's objective, `"perimeter"` or `"area"`.
     - `bandwidth`: `None` (the sides at the footprint's extremes) or the mean-shift kernel's
       width `h` (m, traced) for the seen faces (module docstring).
+    - `min_height`: the footprint takes the points at least this high above the plane (m,
+      traced; the height `H` takes them all).
 
     **Returns:** `(boxes, valid)`: `OrientedBox` with leading axis `C` (axes: footprint long
     side, short side, up) and `bool[C]`; invalid slots are zero boxes.
@@ -292,7 +297,11 @@ def gravity_boxes(
     top = jax.ops.segment_max(jnp.where(ok, heights, -big), seg, n_labels + 1)[:n_labels]
     top = jnp.where(has, top, 0)
 
-    rect = footprint_rectangles(q, jnp.where(ok, labels, -1), n_labels, criterion=criterion)
+    # the footprint: points at least `min_height` above the plane (ground noise that the
+    # plane fit left over, clustered with an object, would widen it)
+    foot = ok & (heights >= jnp.asarray(min_height, dtype))
+    wf = foot.astype(dtype)
+    rect = footprint_rectangles(q, jnp.where(foot, labels, -1), n_labels, criterion=criterion)
     cos, sin = jnp.cos(rect.angle), jnp.sin(rect.angle)
     a1 = cos[:, None] * e1[None, :] + sin[:, None] * e2[None, :]  # (C, 3)
     a2 = -sin[:, None] * e1[None, :] + cos[:, None] * e2[None, :]
@@ -321,7 +330,7 @@ def gravity_boxes(
         xs = jnp.concatenate([x, x], axis=1)  # (N, 4): lo_1, lo_2, hi_1, hi_2
         t = jnp.concatenate([lo, hi], axis=1)  # (C, 4)
         for _ in range(_SHIFTS):
-            wgt = jnp.exp(-0.5 * ((xs - t[own]) / h) ** 2) * w[:, None]
+            wgt = jnp.exp(-0.5 * ((xs - t[own]) / h) ** 2) * wf[:, None]
             num = jax.ops.segment_sum(wgt * xs, seg, n_labels + 1)[:n_labels]
             den = jax.ops.segment_sum(wgt, seg, n_labels + 1)[:n_labels]
             t = jnp.where(den > 0, num / jnp.where(den > 0, den, 1), t)
@@ -330,7 +339,7 @@ def gravity_boxes(
         inward = jnp.concatenate([jnp.ones_like(lo), -jnp.ones_like(hi)], axis=1) * 3 * h
 
         def density(at):
-            k = jnp.exp(-0.5 * ((xs - at[own]) / h) ** 2) * w[:, None]
+            k = jnp.exp(-0.5 * ((xs - at[own]) / h) ** 2) * wf[:, None]
             return jax.ops.segment_sum(k, seg, n_labels + 1)[:n_labels]
 
         peaked = density(t) > _PEAK * density(t + inward)
@@ -364,7 +373,9 @@ def gravity_boxes(
     # a collinear footprint's thin side is its length times the angle's error, at most half
     # the search's last spacing; float rounding adds a few eps of the coordinates' scale
     tol = (1024 * eps + 8 * _final_spacing()) * scale
-    valid = has & (top > tol) & (jnp.min(rect.extent, axis=1) > tol) & (size > tol)
+    valid = (
+        has & (rect.count > 0) & (top > tol) & (jnp.min(rect.extent, axis=1) > tol) & (size > tol)
+    )
 
     if extents is None:
         ext = jnp.concatenate([span, top[:, None]], axis=1)

@@ -82,6 +82,9 @@ class System2Config(eqx.Module):
       `"mode"` (the density mode of the points near it, found by mean shift with kernel width
       `face_bandwidth`, m: the face itself, not its noise's outermost point) or `"extreme"`
       (the outermost point: the box then holds every point of its cluster).
+    - `footprint_min_height`: the gravity box's footprint takes a cluster's points at least
+      this high above the plane (m): ground noise left above the RANSAC threshold and
+      clustered with an object stays out of it.
     """
 
     leaf: float = 0.01
@@ -102,6 +105,7 @@ class System2Config(eqx.Module):
     extents: tuple[float, float, float] | Float[Array, " 3"] | None = None
     faces: str = eqx.field(static=True, default="mode")
     face_bandwidth: float = 0.03
+    footprint_min_height: float = 0.0
 
     def __check_init__(self):
         if self.box not in ("gravity", "pca"):
@@ -214,6 +218,7 @@ def _detect(key, cloud: Cloud, index, camera, cameras, config: System2Config) ->
             config.extents,
             criterion=config.footprint,
             bandwidth=config.face_bandwidth if config.faces == "mode" else None,
+            min_height=config.footprint_min_height,
         )
         valid = clusters.valid & fitted
     return Detections(

@@ -253,6 +253,9 @@ def test_bad_input_gives_masked_boxes_or_errors(x64):
     # empty: no labelled point
     assert not check(blob, np.full(50, -1)).any()
     assert not check(np.zeros((0, 3)), np.zeros(0, int)).any()
+    # no point at least `min_height` above the plane: no footprint
+    assert not check(blob, np.zeros(50, int), min_height=1.0).any()
+    assert check(blob, np.zeros(50, int), min_height=0.2)[0]
     # below the plane (not on the cameras' side)
     assert not check(blob - [0, 0, 1.0], np.zeros(50, int)).any()
     # one point, and collinear points (a vertical line, a line in the plane's direction)
