@@ -11,7 +11,9 @@ with the camera's orientation (no PCA orientation: that would be System 1). Grou
 brick whose box the surface lies on (smallest |signed distance| of the surface centroid); the
 centroid error (eq. 5.29) is to that brick's centre, the orientation error (eq. 5.30) between
 the estimated face normal and the brick's axis closest to it, sign-free (the surface's z axis
-points into the brick by construction).
+points into the brick by construction). A last row repeats both systems with System 1's
+`partial_faces="visibility"`: partly hidden faces placed from their unoccluded edge may then
+be selected (ICP is run on the same surface).
 """
 
 from __future__ import annotations

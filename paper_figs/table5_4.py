@@ -18,7 +18,9 @@ with System 1 run with the pile's colour and brick size:
 - **System 1's own choice** (no ground truth): the best surface under the complete-face
   rectangle test, and, separately, surfaces that pass only the partial-occlusion test (one
   edge matches a model edge, the other is short, `Surfaces.partial`): their ratio is compared
-  with `(w / h)^2` of their visible extents, the rectangle that is actually seen.
+  with `(w / h)^2` of their visible extents, the rectangle that is actually seen; and System
+  1 with `partial_faces="visibility"` (partly hidden faces placed from their unoccluded
+  edge), its best surface against its face's ratio.
 """
 
 from __future__ import annotations
