@@ -21,7 +21,9 @@ fits (`pose.footprint` has the maths):
 - *gravity box* (the default): up the RANSAC plane's normal, across the footprint's
   minimum-perimeter rectangle, from the plane to the highest point; a side that a camera sees
   (within 60 degrees of its normal) sits at the density mode of the points near it, not at
-  the outermost noisy point (depth noise at 4-5 m is 2-3 cm here);
+  the outermost noisy point (depth noise at 4-5 m is 2-3 cm here); the footprint leaves out
+  points less than 5 cm above the plane (ground noise above the RANSAC threshold that joins
+  an object's cluster);
 - *gravity box, class extents known*: Gazebo's unit shapes, `(1, 1, 1)` m for every object
   (the caller's knowledge of the class, never the scene's ground truth); the box keeps them
   and extends away from the cameras from the faces they see;
