@@ -165,6 +165,8 @@ def _figure(out: Path, k: int, clouds, Ts, corners):
             for b in range(a + 1, 8):
                 if bin(a ^ b).count("1") == 1:
                     ax.plot(*np.stack([box[a], box[b]]).T, "r-", lw=1)
+    span = np.ptp(np.concatenate([np.asarray(corners).reshape(-1, 3), [T[:3, 3] for T in Ts]]), 0)
+    ax.set_box_aspect(np.maximum(span, 0.1))  # metres alike on the three axes
     ax.set_title(f"Fig. 5.8-like: trial {k}, fused cameras, gravity boxes")
     fig.savefig(out / "table5_5_boxes.png", dpi=120)
     plt.close(fig)
