@@ -403,15 +403,28 @@ def bench_system1_front_end(args, repeats):
         f"{ok.sum()}/{n} normals: |cos| >= 1 - 1e-4 at {np.mean(dots >= 1 - 1e-4):.4f}, min "
         f"{dots.min():.5f}; curvature max |diff| {dcurv.max():.1e}",
     )
-    hybrid = o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius, cfg.max_candidates)
-    row(
-        "normals only (r 60 mm)",
-        t_ours,
-        median_time(lambda: pv.estimate_normals(hybrid), repeats),
-        f"open3d estimate_normals(Hybrid(r, {cfg.max_candidates})), no curvature",
-        "same neighbourhoods as the Radius search (no point has more than "
-        f"{cfg.max_candidates} neighbours: {int(np.asarray(nrm.count)[:n].max())} at most)",
+    # normals alone, on a cloud without covariances (Open3D's estimate_normals reuses stored
+    # covariances: timed after estimate_covariances it only solves the eigenproblems)
+    pn = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vp))
+    same_nbhd = (
+        "same neighbourhoods as ours (no point has more than "
+        f"{cfg.max_candidates} neighbours: {int(np.asarray(nrm.count)[:n].max())} at most)"
     )
+    for label, param in (
+        ("Radius(r)", radius),
+        (
+            f"Hybrid(r, {cfg.max_candidates})",
+            o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius, cfg.max_candidates),
+        ),
+    ):
+        row(
+            "normals only (r 60 mm)",
+            t_ours,
+            median_time(lambda p=param: pn.estimate_normals(p), repeats),
+            f"open3d estimate_normals({label}), no curvature",
+            same_nbhd,
+        )
+    assert not pn.has_covariances()
 
     # 3. the 30 nearest within the radius (System 1's neighbour lists)
     k = cfg.n_neighbours
