@@ -147,10 +147,10 @@ def _hash_slots(key, valid, table_size: int):
 
     Linear probing done in parallel: each round, every unplaced point bids for its current
     slot (a scatter-min: the smallest key wins an empty slot); points whose slot then holds
-    their key are placed, the others step to the next slot. A key's probe
-    sequence is the same for all its points, so they are placed together. The loop ends when
-    every point is placed or the table is full: a non-full table always has a free slot
-    within `table_size` steps, so no key is dropped while there is room.
+    their key are placed, the others step to the next slot. A key's probe sequence is the
+    same for all its points, so they are placed together. The loop ends when every point is
+    placed or the table is full: a non-full table always has a free slot within `table_size`
+    steps, so no key is dropped while there is room.
 
     **Arguments:** `key` (`int[N]`, distinct values other than the dtype's maximum),
     `valid` (`bool[N]`), `table_size` (static power of two).
@@ -192,6 +192,8 @@ def _hash_slots(key, valid, table_size: int):
 @functools.partial(jax.jit, static_argnames=("capacity", "grid", "min_points"))
 def _voxel_downsample(cloud: Cloud, leaf, capacity: int, grid: str, min_points: int):
     n = cloud.capacity
+    # the mask and the keys computed once: XLA's fusion would otherwise recompute them (and
+    # an upstream filter's mask) inside each of their many consumers
     cloud = eqx.tree_at(lambda c: c.valid, cloud, lax.optimization_barrier(cloud.valid))
     key, too_big = voxel_keys(cloud.points, cloud.valid, leaf, grid)
     key = lax.optimization_barrier(key)
