@@ -97,6 +97,8 @@ class System1Config(eqx.Module):
     (`"reject"`: left out; `"visibility"`: the best `max_partial` are placed from their
     unoccluded edge by the camera rays of the raw cloud, `_place_partial`, with
     `visibility_margin` (m), `max_seen_through` (share of rays) and `min_rays`).
+    Boundary refinement (`_refine_labels`): `refine_rounds` rounds (0: the region-growing
+    labels as they are), `refine_distance` (m).
     Capacities: `capacity` (voxel slots; the default holds a full 640x480 frame at 1 cm
     voxels), `max_segments`, `max_iterations` (label-propagation rounds), `max_candidates`.
     """
@@ -124,6 +126,10 @@ class System1Config(eqx.Module):
     visibility_margin: float = 0.02
     max_seen_through: float = 0.1
     min_rays: int = 10
+    refine_distance: float = 0.02
+    min_slant: float = 0.2
+    box_trim: float = 0.01
+    max_plane_rms: float = 0.015
     use_hue: bool = eqx.field(static=True, default=False)
     n_neighbours: int = eqx.field(static=True, default=30)
     neighbours: str = eqx.field(static=True, default="knn")
@@ -137,6 +143,8 @@ class System1Config(eqx.Module):
     max_segments: int = eqx.field(static=True, default=64)
     max_iterations: int = eqx.field(static=True, default=256)
     max_candidates: int = eqx.field(static=True, default=256)
+    refine_rounds: int = eqx.field(static=True, default=2)
+    split_bent: bool = eqx.field(static=True, default=True)
 
 
 class Surfaces(eqx.Module):
@@ -230,7 +238,7 @@ def _model_faces(dims):
     return faces, depth
 
 
-def _extents(points, labels, frames: PCAFrame, c: int, mode: str, n_angles: int):
+def _extents(points, labels, frames: PCAFrame, c: int, mode: str, n_angles: int, trim=0.0):
     """Per surface: the frame (its in-plane axes turned to the least-area box in `"box"`
     mode), `lower`, `upper` (`(C, 2)`), `width`, `height`, and the face centre's offset
     `(C, 2)` along the frame's x and y from the PCA mean."""
@@ -277,8 +285,134 @@ def _extents(points, labels, frames: PCAFrame, c: int, mode: str, n_angles: int)
         jnp.where(tall[:, None], jnp.stack([hi[:, 1], -lo[:, 0]], 1), hi),
     )
     frames = eqx.tree_at(lambda f: f.axes, frames, jnp.stack([x, y, az], axis=2))
+    # the trimmed range along the box axes (`trim = 0`: `max - min`): depth noise moves the
+    # points of a face's edge past it (an oblique ray carries the noise into the face's
+    # plane), and a few of them widen `max - min` by several noise widths
+    lo, hi = _trimmed_range(points, seg, frames, own, c, trim)
+    lo, hi = jnp.where(some, lo, 0), jnp.where(some, hi, 0)
     size = hi - lo
     return frames, lo, hi, size[:, 0], size[:, 1], (lo + hi) / 2
+
+
+def _trimmed_range(points, seg, frames: PCAFrame, own, c: int, trim):
+    """Per surface and in-plane axis, the range of a uniform distribution from its quantiles.
+
+    With `q_a`, `q_b` the surface's `a = trim` and `b = 1 - trim` quantiles (order statistics
+    `floor(a (n - 1))`, `ceil(b (n - 1))`) of the coordinates `x . (p - mu)`, `y . (p - mu)`:
+    a uniform distribution on `[lo, hi]` has `q_a = lo + a (hi - lo)`, so `hi - lo = (q_b -
+    q_a) / (1 - 2 a)` about the centre `(q_a + q_b) / 2`. `seg` (`int[N]`, `c` for none);
+    returns `lo`, `hi` (`(C, 2)`, relative to the PCA mean).
+    """
+    n_pts = points.shape[0]
+    count = jax.ops.segment_sum(jnp.ones((n_pts,), jnp.int32), seg, c + 1)
+    start = (jnp.cumsum(count) - count)[:c]
+    n = count[:c]
+    rel = points - frames.mean[own]
+    out_lo, out_hi = [], []
+    for k in range(2):
+        v = jnp.sum(rel * frames.axes[own][:, :, k], axis=1)
+        sorted_v = v[jnp.lexsort((v, seg))]
+        last = jnp.maximum(n - 1, 0).astype(points.dtype)
+        i_a = start + jnp.floor(trim * last).astype(jnp.int32)
+        i_b = start + jnp.ceil((1 - trim) * last).astype(jnp.int32)
+        q_a = sorted_v[jnp.clip(i_a, 0, n_pts - 1)]
+        q_b = sorted_v[jnp.clip(i_b, 0, n_pts - 1)]
+        half = (q_b - q_a) / (1 - 2 * trim) / 2
+        mid = (q_a + q_b) / 2
+        out_lo.append(mid - half)
+        out_hi.append(mid + half)
+    return jnp.stack(out_lo, 1), jnp.stack(out_hi, 1)
+
+
+def _top_eigenvector(m):
+    """The unit eigenvector of the largest eigenvalue of each symmetric `(..., 3, 3)`."""
+    return jnp.linalg.eigh(m)[1][..., -1]
+
+
+def _split_bent(normals, normal_valid, labels, frames: PCAFrame, config: System1Config):
+    """Split a segment that runs round an edge into its two faces, by their normals.
+
+    Region growing in smooth mode compares neighbours, not the seed: normals estimated over
+    `normal_radius` turn gradually across an edge, and a segment can run on round it onto
+    the next face. Such a segment is not flat: its plane residual `sqrt(lambda_3)` exceeds
+    `max_plane_rms` (m). Its point normals `n` are parted by two rounds of 2-means on the
+    axes `a`, `b` (unit, sign-free: `n` joins `b` when `|n . b| > |n . a|`): `a` the top
+    eigenvector of `sum n n^T` over the segment, `b` that of the points more than 45 degrees
+    from `a`, then each the top eigenvector of its own points. When `|a . b| <= cos(45 deg)`
+    and `b` has at least `min_surface_points` points, those points take a free label slot
+    (the `k`-th such segment the `k`-th unused slot; none left: unsplit). `normals`
+    (`float[N, 3]`), `normal_valid` (`bool[N]`), `labels` (`int[N]`, `-1` none), `frames`
+    (the segments' PCA). Returns the new `int[N]` labels.
+    """
+    c = config.max_segments
+    inside = (labels >= 0) & normal_valid
+    seg = jnp.where(inside, labels, c)
+    own = jnp.clip(labels, 0, c - 1)
+    nn = normals[:, :, None] * normals[:, None, :]
+    cos45 = jnp.asarray(np.cos(np.pi / 4), normals.dtype)
+
+    def axis(mask):
+        m = jax.ops.segment_sum(jnp.where(mask[:, None, None], nn, 0), seg, c + 1)[:c]
+        return _top_eigenvector(m)
+
+    a = axis(inside)
+    b = axis(inside & (jnp.abs(jnp.sum(normals * a[own], 1)) < cos45))
+    for _ in range(2):
+        to_b = inside & (jnp.abs(jnp.sum(normals * b[own], 1)) > jnp.abs(jnp.sum(normals * a[own], 1)))
+        a, b = axis(inside & ~to_b), axis(to_b)
+    to_b = inside & (jnp.abs(jnp.sum(normals * b[own], 1)) > jnp.abs(jnp.sum(normals * a[own], 1)))
+    n_b = jax.ops.segment_sum(to_b.astype(jnp.int32), seg, c + 1)[:c]
+    rms = jnp.sqrt(jnp.maximum(frames.eigenvalues[:, 2], 0))
+    bent = (
+        frames.valid
+        & (rms > config.max_plane_rms)
+        & (jnp.abs(jnp.sum(a * b, 1)) <= cos45)
+        & (n_b >= config.min_surface_points)
+    )
+    free = jnp.argsort(frames.count > 0, stable=True)  # unused slots first
+    n_free = jnp.sum(frames.count == 0)
+    rank = jnp.cumsum(bent) - 1
+    slot = jnp.where(bent & (rank < n_free), free[jnp.clip(rank, 0, c - 1)], -1)
+    move = to_b & (slot[own] >= 0)
+    return jnp.where(move, slot[own], labels)
+
+
+def _refine_labels(points, valid, index, labels, config: System1Config):
+    """Boundary refinement: each voxel joins the nearest plane among its neighbours' surfaces.
+
+    Normals estimated over `normal_radius` turn gradually across a shared edge of two faces,
+    so region growing (smooth mode) lets one face's segment run on around the edge and take a
+    strip of the other (about a normal radius wide), and leaves other strips unlabelled; the
+    strip shortens one face's edge and lengthens the other's. Per round: the PCA plane
+    `(mu_s, n_s)` of every surface `s` with at least `min_surface_points` points; the
+    candidates of voxel `i` are its own label and its neighbours' (`index`, `int[N, K]`,
+    `-1` unused); `i` takes the candidate with the least plane distance `|n_s . (p_i - mu_s)|`
+    if that is at most `refine_distance` (m), else keeps its label. Across a straight edge this
+    is the assignment to the nearer of the two planes: the boundary moves to the bisector of
+    the faces, the edge itself for noise-free points. `points` (`float[N, 3]`, m), `valid`
+    (`bool[N]`), `labels` (`int[N]`, `-1` none); returns the refined `int[N]` labels.
+    """
+    c = config.max_segments
+    n_pts = points.shape[0]
+    rows = jnp.arange(n_pts)
+    norm = jnp.linalg.norm(points, axis=1, keepdims=True)
+    ray = points / jnp.where(norm > 0, norm, 1)
+    for _ in range(config.refine_rounds):
+        frames = pca_per_label(points, labels, c)
+        usable = frames.valid & (frames.count >= config.min_surface_points)
+        nb_labels = jnp.where(index >= 0, labels[jnp.clip(index, 0, n_pts - 1)], -1)
+        cand = jnp.concatenate([labels[:, None], nb_labels], axis=1)  # (N, K + 1)
+        own = jnp.clip(cand, 0, c - 1)
+        normal, mean = frames.axes[own][..., 2], frames.mean[own]
+        # the residual along the camera ray (the direction of the depth noise)
+        off = jnp.abs(jnp.sum(normal * (points[:, None, :] - mean), axis=-1))
+        slant = jnp.abs(jnp.sum(normal * ray[:, None, :], axis=-1))
+        dist = off / jnp.maximum(slant, config.min_slant)
+        ok = (cand >= 0) & usable[own] & (dist <= config.refine_distance)
+        pick = jnp.argmin(jnp.where(ok, dist, jnp.inf), axis=1)
+        new = jnp.where(jnp.any(ok, axis=1), cand[rows, pick], labels)
+        labels = jnp.where(valid, new, -1)
+    return labels
 
 
 def _surfaces(points, labels, config: System1Config) -> Surfaces:
@@ -286,7 +420,7 @@ def _surfaces(points, labels, config: System1Config) -> Surfaces:
     dtype = points.dtype
     frames = orient_towards(pca_per_label(points, labels, c), jnp.asarray([0.0, 0.0, 1.0]))
     frames, lo, hi, width, height, offset = _extents(
-        points, labels, frames, c, config.extents, config.box_angles
+        points, labels, frames, c, config.extents, config.box_angles, config.box_trim
     )
     centre = frames.mean + jnp.einsum("cij,cj->ci", frames.axes[:, :, :2], offset)
     faces, depths = _model_faces(jnp.asarray(config.dims, dtype))
@@ -545,6 +679,10 @@ def _detect_surfaces(cloud: Cloud, config: System1Config) -> System1Frame:
         max_iterations=config.max_iterations,
     )
     labels = jnp.where(segments.labels < config.max_segments, segments.labels, -1)
+    if config.split_bent:
+        frames = pca_per_label(c.points, labels, config.max_segments)
+        labels = _split_bent(normals.normals, normals.valid, labels, frames, config)
+    labels = _refine_labels(c.points, c.valid, nb.index, labels, config)
     surfaces = _surfaces(c.points, labels, config)
     if config.partial_faces == "visibility":
         surfaces = _place_partial(cloud, c.points, labels, surfaces, config)

@@ -40,10 +40,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from pose.boxes import OrientedBox, box_corners
-from pose.cloud import Cloud, concatenate, select, transform
+from pose.cloud import Cloud, compaction_index, concatenate, select, transform
 from pose.clustering import Clusters, euclidean_clusters
 from pose.filters import distance_filter
 from pose.footprint import gravity_boxes
@@ -184,6 +185,42 @@ def boxes_per_label(
     return OrientedBox(center=centre, rotation=frames.axes, extent=hi - lo), frames
 
 
+def _gravity_boxes(points, labels, plane: Plane, cameras, config: System2Config):
+    """`gravity_boxes` of the labelled points; in `cluster_slots` compacted slots when they fit.
+
+    The fit's per-point work (footprint projections at every search angle, the faces' mean
+    shift) scales with the slots it is given, and the clusters are few of the voxel cloud's
+    slots: packing the labelled points (in order) gives the same boxes at a fraction of the
+    work. A `lax.cond`, so under `vmap` both branches run.
+    """
+
+    def fit(p, lab):
+        return gravity_boxes(
+            p,
+            lab,
+            config.max_clusters,
+            plane.coefficients,
+            cameras,
+            config.extents,
+            criterion=config.footprint,
+            bandwidth=config.face_bandwidth if config.faces == "mode" else None,
+            min_height=config.footprint_min_height,
+        )
+
+    slots = config.cluster_slots
+    if slots is None or slots >= points.shape[0]:
+        return fit(points, labels)
+    labelled = labels >= 0
+
+    def compacted(_):
+        slot, _ = compaction_index(labelled, slots)
+        p = jnp.zeros((slots, 3), points.dtype).at[slot].set(points, mode="drop")
+        lab = jnp.full((slots,), -1, labels.dtype).at[slot].set(labels, mode="drop")
+        return fit(p, lab)
+
+    return lax.cond(jnp.sum(labelled) <= slots, compacted, lambda _: fit(points, labels), None)
+
+
 def _detect(key, cloud: Cloud, index, camera, cameras, config: System2Config) -> Detections:
     plane = ransac_plane(
         key,
@@ -209,17 +246,7 @@ def _detect(key, cloud: Cloud, index, camera, cameras, config: System2Config) ->
     if config.box == "pca":
         boxes, valid = pca_boxes, clusters.valid
     else:
-        boxes, fitted = gravity_boxes(
-            objects.points,
-            clusters.labels,
-            config.max_clusters,
-            plane.coefficients,
-            cameras,
-            config.extents,
-            criterion=config.footprint,
-            bandwidth=config.face_bandwidth if config.faces == "mode" else None,
-            min_height=config.footprint_min_height,
-        )
+        boxes, fitted = _gravity_boxes(objects.points, clusters.labels, plane, cameras, config)
         valid = clusters.valid & fitted
     return Detections(
         boxes=boxes,

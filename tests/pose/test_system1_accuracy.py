@@ -312,3 +312,99 @@ def test_degraded_when_capacity_overflows_or_growing_stops():
 def test_default_capacity_holds_a_full_d435_frame():
     # 640 x 480 pixels with the ground at 1 cm voxels: up to about 100000 occupied voxels
     assert System1Config().capacity >= 131072
+
+
+def _two_faces(rng, dtype, noise=0.004, spacing=0.01):
+    """A frontal 0.6 x 0.2 face (normal towards the camera) and the brick's top face seen
+    obliquely, meeting at an edge, with range noise along the camera rays: points, the face
+    of each point (0 front, 1 top), the front face's in-plane coordinates."""
+    centre = np.array([0.0, 0.3, 2.0])
+    u = np.arange(-0.3 + spacing / 2, 0.3, spacing)
+    v = np.arange(-0.1 + spacing / 2, 0.1, spacing)
+    a, b = (x.ravel() for x in np.meshgrid(u, v))
+    front = centre + np.stack([a, b, np.full_like(a, -0.1)], 1)
+    top = centre + np.stack([a, np.full_like(a, -0.1), b], 1)
+    p = np.vstack([front, top])
+    face = np.repeat([0, 1], len(a))
+    r = np.linalg.norm(p, axis=1, keepdims=True)
+    p = p * (1 + rng.normal(0, noise, (len(p), 1)) / r)
+    return p.astype(dtype), face
+
+
+def _neighbours(points, radius=0.03, k=30):
+    from pose.neighbours import knn
+
+    valid = jnp.ones(points.shape[0], bool)
+    return knn(jnp.asarray(points), valid, k, radius).index
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_refine_labels_moves_a_wrapped_strip_back_to_its_face(dtype):
+    # region growing ran on round the edge: the top face's segment holds the front face's
+    # 2 cm strip along it, which cuts the front face's minor variance H^2 / 12 by a third
+    from pose.system1 import _refine_labels
+
+    rng = np.random.default_rng(4)
+    p, face = _two_faces(rng, dtype)
+    strip = (face == 0) & (p[:, 1] - 0.3 < -0.08)
+    labels = jnp.asarray(np.where(strip, 1, face).astype(np.int32))
+    index = _neighbours(p)
+    cfg = dataclasses.replace(CONFIG, max_segments=4)
+    out = np.asarray(_refine_labels(jnp.asarray(p), jnp.ones(len(p), bool), index, labels, cfg))
+    front = out == 0
+    assert np.mean(out == face) > 0.97
+    var_h = np.var(p[front, 1])
+    assert var_h == pytest.approx(0.2**2 / 12, rel=0.05)
+    # no rounds: the labels as given
+    none = dataclasses.replace(cfg, refine_rounds=0)
+    kept = _refine_labels(jnp.asarray(p), jnp.ones(len(p), bool), index, labels, none)
+    np.testing.assert_array_equal(np.asarray(kept), np.asarray(labels))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_split_bent_parts_a_segment_round_an_edge(dtype):
+    # one segment over both faces (an L in section, plane residual ~5 cm): split by normals
+    # into the two faces; a flat noisy face stays whole
+    from pose.pca import pca_per_label
+    from pose.system1 import _split_bent
+
+    rng = np.random.default_rng(6)
+    p, face = _two_faces(rng, dtype)
+    n = np.where(face[:, None] == 0, [0.0, 0.0, -1.0], [0.0, -1.0, 0.0])
+    n = n + rng.normal(0, 0.1, n.shape)
+    n = (n / np.linalg.norm(n, axis=1, keepdims=True)).astype(dtype)
+    cfg = dataclasses.replace(CONFIG, max_segments=4)
+    labels = jnp.zeros(len(p), jnp.int32)
+    frames = pca_per_label(jnp.asarray(p), labels, 4)
+    out = np.asarray(_split_bent(jnp.asarray(n), jnp.ones(len(p), bool), labels, frames, cfg))
+    assert set(np.unique(out)) == {0, 1}
+    agree = max(np.mean(out == face), np.mean(out == 1 - face))
+    assert agree > 0.99
+    flat = face == 0
+    frames = pca_per_label(jnp.asarray(p[flat]), labels[flat], 4)
+    kept = _split_bent(jnp.asarray(n[flat]), jnp.ones(flat.sum(), bool), labels[flat], frames, cfg)
+    assert (np.asarray(kept) == 0).all()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_trimmed_extents_of_a_face_with_noisy_edge_points(dtype):
+    # a uniform 0.6 x 0.2 rectangle whose edge points (1 %, fewer than the 2 x 1 % trimmed)
+    # scatter up to 3 cm past its long edges: max - min is 0.05 m too tall, the trimmed
+    # range is the rectangle's
+    from pose.pca import pca_per_label
+    from pose.system1 import _extents
+
+    rng = np.random.default_rng(9)
+    n_pts = 4000
+    x = rng.uniform(-0.3, 0.3, n_pts)
+    y = rng.uniform(-0.1, 0.1, n_pts)
+    edge = rng.random(n_pts) < 0.01
+    y = np.where(edge, np.sign(y) * (0.1 + rng.uniform(0, 0.03, n_pts)), y)
+    p = np.stack([x, y, np.full(n_pts, 1.5)], 1).astype(dtype)
+    labels = jnp.zeros(n_pts, jnp.int32)
+    frames = pca_per_label(jnp.asarray(p), labels, 2)
+    _, lo, hi, w, h, off = _extents(jnp.asarray(p), labels, frames, 2, "box", 45, 0.01)
+    assert float(w[0]) == pytest.approx(0.6, abs=0.01)
+    assert float(h[0]) == pytest.approx(0.2, abs=0.01)
+    _, _, _, _, h_max, _ = _extents(jnp.asarray(p), labels, frames, 2, "box", 45, 0.0)
+    assert float(h_max[0]) > 0.24
