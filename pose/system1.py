@@ -357,10 +357,14 @@ def _split_bent(normals, normal_valid, labels, frames: PCAFrame, config: System1
 
     a = axis(inside)
     b = axis(inside & (jnp.abs(jnp.sum(normals * a[own], 1)) < cos45))
+    def nearer_b(a, b):
+        along = lambda u: jnp.abs(jnp.sum(normals * u[own], 1))  # noqa: E731
+        return inside & (along(b) > along(a))
+
     for _ in range(2):
-        to_b = inside & (jnp.abs(jnp.sum(normals * b[own], 1)) > jnp.abs(jnp.sum(normals * a[own], 1)))
+        to_b = nearer_b(a, b)
         a, b = axis(inside & ~to_b), axis(to_b)
-    to_b = inside & (jnp.abs(jnp.sum(normals * b[own], 1)) > jnp.abs(jnp.sum(normals * a[own], 1)))
+    to_b = nearer_b(a, b)
     n_b = jax.ops.segment_sum(to_b.astype(jnp.int32), seg, c + 1)[:c]
     rms = jnp.sqrt(jnp.maximum(frames.eigenvalues[:, 2], 0))
     bent = (
