@@ -125,25 +125,25 @@ def plane_basis(up: Float[ArrayLike, " 3"]) -> tuple[Float[Array, " 3"], Float[A
     return e1, jnp.cross(up, e1)
 
 
-def _extremes(values, seg, has, n_labels):
-    """Per-label min and max of `values (N, T)` (`seg` = label, `n_labels` = none) -> `(C, T)`."""
-    big = jnp.asarray(jnp.finfo(values.dtype).max, values.dtype)
-    member = (seg < n_labels)[:, None]
-    lo = jax.ops.segment_min(jnp.where(member, values, big), seg, n_labels + 1)[:n_labels]
-    hi = jax.ops.segment_max(jnp.where(member, values, -big), seg, n_labels + 1)[:n_labels]
-    # empty labels: zeros, so no `big - (-big)` overflow reaches an area
-    return jnp.where(has[:, None], lo, 0), jnp.where(has[:, None], hi, 0)
-
-
 def _spans(q, seg, has, n_labels, angles):
-    """Rectangle sides for per-label angles `(C, T)`: `(lo, hi)` along `a_1` and `a_2`."""
+    """Rectangle sides for per-label angles `(C, T)`: `(lo, hi)` along `a_1` and `a_2`.
+
+    `seg` sorted (the caller orders the points by label), so the four extremes are one
+    sorted segment max of `(u, -u, v, -v)`; the trigonometry is per label and angle, not per
+    point.
+    """
+    t = angles.shape[1]
     own = jnp.clip(seg, 0, n_labels - 1)
-    th = angles[own]  # (N, T)
-    cos, sin = jnp.cos(th), jnp.sin(th)
+    cos, sin = jnp.cos(angles)[own], jnp.sin(angles)[own]  # (N, T)
     u = q[:, :1] * cos + q[:, 1:] * sin
     v = -q[:, :1] * sin + q[:, 1:] * cos
-    lo1, hi1 = _extremes(u, seg, has, n_labels)
-    lo2, hi2 = _extremes(v, seg, has, n_labels)
+    big = jnp.asarray(jnp.finfo(q.dtype).max, q.dtype)
+    member = (seg < n_labels)[:, None]
+    stacked = jnp.where(member, jnp.concatenate([u, -u, v, -v], axis=1), -big)
+    ext = jax.ops.segment_max(stacked, seg, n_labels + 1, indices_are_sorted=True)[:n_labels]
+    # empty labels: zeros, so no `big - (-big)` overflow reaches an area
+    ext = jnp.where(has[:, None], ext, 0)
+    hi1, lo1, hi2, lo2 = ext[:, :t], -ext[:, t : 2 * t], ext[:, 2 * t : 3 * t], -ext[:, 3 * t :]
     return lo1, hi1, lo2, hi2
 
 
@@ -175,7 +175,12 @@ def footprint_rectangles(
     ok = (labels >= 0) & (labels < n_labels) & jnp.all(jnp.isfinite(q), axis=1)
     seg = jnp.where(ok, labels, n_labels)
     q = jnp.where(ok[:, None], q, 0)
-    count = jax.ops.segment_sum(ok.astype(jnp.int32), seg, n_labels + 1)[:n_labels]
+    # ordered by label: every angle's extremes are then sorted segment reductions
+    order = jnp.argsort(seg, stable=True)
+    seg, q = seg[order], q[order]
+    count = jax.ops.segment_sum(
+        (seg < n_labels).astype(jnp.int32), seg, n_labels + 1, indices_are_sorted=True
+    )[:n_labels]
     has = count > 0
 
     if criterion not in ("area", "perimeter"):
@@ -282,11 +287,14 @@ def gravity_boxes(
 
     ok = (labels >= 0) & (labels < n_labels) & jnp.all(jnp.isfinite(points), axis=1)
     seg = jnp.where(ok, labels, n_labels)
+    # ordered by label, so every per-label reduction below is a sorted segment reduction
+    order = jnp.argsort(seg, stable=True)
+    ok, seg, points, labels = ok[order], seg[order], points[order], labels[order]
     pts = jnp.where(ok[:, None], points, 0)
     w = ok.astype(dtype)
-    count = jax.ops.segment_sum(w, seg, n_labels + 1)[:n_labels]
+    count = jax.ops.segment_sum(w, seg, n_labels + 1, indices_are_sorted=True)[:n_labels]
     has = count > 0
-    mean = jax.ops.segment_sum(pts, seg, n_labels + 1)[:n_labels]
+    mean = jax.ops.segment_sum(pts, seg, n_labels + 1, indices_are_sorted=True)[:n_labels]
     mean = mean / jnp.where(has, count, 1)[:, None]
     m = mean - (mean @ up + d_up)[:, None] * up[None, :]  # the mean's foot on the plane
     own = jnp.clip(seg, 0, n_labels - 1)
@@ -294,7 +302,9 @@ def gravity_boxes(
     q = jnp.stack([rel @ e1, rel @ e2], axis=1)
     heights = rel @ up  # m lies on the plane, so this is h(p)
     big = jnp.asarray(jnp.finfo(dtype).max, dtype)
-    top = jax.ops.segment_max(jnp.where(ok, heights, -big), seg, n_labels + 1)[:n_labels]
+    top = jax.ops.segment_max(
+        jnp.where(ok, heights, -big), seg, n_labels + 1, indices_are_sorted=True
+    )[:n_labels]
     top = jnp.where(has, top, 0)
 
     # the footprint: points at least `min_height` above the plane (ground noise that the
@@ -331,8 +341,10 @@ def gravity_boxes(
         t = jnp.concatenate([lo, hi], axis=1)  # (C, 4)
         for _ in range(_SHIFTS):
             wgt = jnp.exp(-0.5 * ((xs - t[own]) / h) ** 2) * wf[:, None]
-            num = jax.ops.segment_sum(wgt * xs, seg, n_labels + 1)[:n_labels]
-            den = jax.ops.segment_sum(wgt, seg, n_labels + 1)[:n_labels]
+            num = jax.ops.segment_sum(
+                wgt * xs, seg, n_labels + 1, indices_are_sorted=True
+            )[:n_labels]
+            den = jax.ops.segment_sum(wgt, seg, n_labels + 1, indices_are_sorted=True)[:n_labels]
             t = jnp.where(den > 0, num / jnp.where(den > 0, den, 1), t)
         # a face is a peak: the density at the mode well above the density `3 h` further in
         # (a sphere's side, whose projected density is flat, keeps its extreme)
@@ -340,7 +352,7 @@ def gravity_boxes(
 
         def density(at):
             k = jnp.exp(-0.5 * ((xs - at[own]) / h) ** 2) * wf[:, None]
-            return jax.ops.segment_sum(k, seg, n_labels + 1)[:n_labels]
+            return jax.ops.segment_sum(k, seg, n_labels + 1, indices_are_sorted=True)[:n_labels]
 
         peaked = density(t) > _PEAK * density(t + inward)
         lo_m, hi_m = t[:, :2], t[:, 2:]
