@@ -69,6 +69,8 @@ def open3d_system2(points, leaf=0.01, threshold=0.01, tolerance=0.02, min_size=5
 
 
 def bench_system2(args, repeats):
+    import dataclasses
+
     import jax
     import numpy as np
 
@@ -105,6 +107,18 @@ def bench_system2(args, repeats):
             row["ratio"] = row["open3d_ms"] / row["ours_ms"]
         rows.append(row)
         print_row(row)
+        # the same pipeline with PCA boxes (Open3D's oriented boxes are PCA boxes too)
+        pca_cfg = dataclasses.replace(cfg, box="pca")
+        t_pca = median_time(
+            lambda: jax.block_until_ready(system2(key, cloud, pca_cfg)),  # noqa: B023
+            repeats,
+        )
+        pca_row = {"case": f"System 2 (PCA boxes), mOSD {name}", "ours_ms": 1e3 * t_pca}
+        if "open3d_ms" in row:
+            pca_row["open3d_ms"] = row["open3d_ms"]
+            pca_row["ratio"] = row["open3d_ms"] / pca_row["ours_ms"]
+        rows.append(pca_row)
+        print_row(pca_row)
     return rows
 
 
