@@ -193,13 +193,16 @@ def test_gravity_box_float32_far_from_origin():
     np.testing.assert_allclose(np.asarray(box.extent[0]), dims, atol=0.008)
 
 
-def test_known_extents_extend_away_from_the_camera(x64):
+@pytest.mark.parametrize("side", [-1.0, 1.0])
+def test_known_extents_extend_away_from_the_camera(x64, side):
+    # `side`: the camera in front of one long face or the other, so the seen face is the
+    # footprint rectangle's low side in one case and its high side in the other
     rng = np.random.default_rng(4)
     dims = np.array([1.0, 0.6, 0.8])
     R, T = box_frame(0.3)
     centre = R[:, 2] * 0.4 + np.array([3.0, 1.0, 0.0])
     # straight in front of the box's long face: only that face (and no top) is seen
-    cam = centre - R[:, 1] * 3.0 + np.array([0, 0, 0.1])
+    cam = centre + side * R[:, 1] * 3.0 + np.array([0, 0, 0.1])
     p = visible_faces(rng, dims, centre, R, [cam])
     labels = np.zeros(len(p), int)
     fitted, ok = gravity_boxes(p, labels, 1, plane_of(T), cam)
@@ -213,7 +216,7 @@ def test_known_extents_extend_away_from_the_camera(x64):
     np.testing.assert_allclose(np.asarray(known.extent[0]), dims, atol=1e-12)
     assert np.linalg.norm(np.asarray(known.center[0]) - centre) < 0.005
     # two cameras a quarter turn apart see two faces; the box still sits on the far side
-    cams = np.stack([cam, centre - R[:, 0] * 3.0 + np.array([0, 0, 0.1])])
+    cams = np.stack([cam, centre + side * R[:, 0] * 3.0 + np.array([0, 0, 0.1])])
     p2 = visible_faces(rng, dims, centre, R, cams)
     two, ok = gravity_boxes(p2, np.zeros(len(p2), int), 1, plane_of(T), cams, dims)
     assert bool(ok[0]) and np.linalg.norm(np.asarray(two.center[0]) - centre) < 0.005
