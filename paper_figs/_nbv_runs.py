@@ -20,6 +20,7 @@ Tables 4.1, 4.2, Fig. 4.5 and the learned weights share runs.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import zlib
 from collections.abc import Sequence
@@ -109,12 +110,40 @@ def episode_spec(quick: bool) -> EpisodeSpec:
     )
 
 
+_SOURCE_PACKAGES = ("nbv", "gpis_jax", "scenes", "frontiers", "pose")
+
+
+def source_digest() -> str:
+    """A digest of the library's source that episodes run (the `.py` files of
+    `_SOURCE_PACKAGES`, by relative path and content): a changed loop, map or scene gives
+    another cache key, so episodes of older code are not read back as this code's."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in _SOURCE_PACKAGES:
+        for path in sorted((root / pkg).rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def spec_digest(spec) -> str:
+    """A digest of every field of an episode spec: its pytree structure (static options,
+    sizes, budgets) and the value of every leaf (stand-off, weights, noise, ...)."""
+    leaves, treedef = jax.tree_util.tree_flatten(spec)
+    h = hashlib.sha256(str(treedef).encode())
+    for leaf in leaves:
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:12]
+
+
 def spec_tag(quick: bool) -> str:
-    """``quick`` or ``full`` and a digest of the episode spec's static options (its pytree
-    structure: loop options, sizes, budgets), so that cached episodes of another spec, such as
-    a folder filled before the loop's defaults changed, are not read back as this one's."""
-    structure = str(jax.tree_util.tree_structure(episode_spec(quick)))
-    return f"{'quick' if quick else 'full'}_{zlib.crc32(structure.encode()):08x}"
+    """``quick`` or ``full``, a digest of every episode-spec field (`spec_digest`) and of the
+    library's source (`source_digest`): cached episodes of another spec (another stand-off, a
+    folder filled before the loop's defaults changed) or of other code are not read back."""
+    mode = "quick" if quick else "full"
+    return f"{mode}_{spec_digest(episode_spec(quick))}_{source_digest()}"
 
 
 _STAGES: dict = {}
@@ -253,7 +282,7 @@ def _run_batch(out, name, slots, weights, method, quick, record, cycles) -> dict
             start,
             method=method,
             weights=stacked,
-            key=jax.random.PRNGKey(len(name)),
+            key=slot_keys(padded),  # a slot's noise and choices, whatever batch it is in
             progress=True,
             record=record,
             cycles=cycles,
