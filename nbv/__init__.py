@@ -20,7 +20,10 @@
   ``"random"``), `CycleRecord`, `EpisodeResult`; `thesis_loop` (a spec without the three loop
   options the thesis did not have: uncovered picks, detours, closer rings);
 - learned weights: `Decision`, `surrogate`, `fit` (`TRAINABLE`: the weights it fits by default
-  in `paper_figs`).
+  in `paper_figs`);
+- perception: perceivers (`AbstractPerceiver`, `TagPerceiver`: the thesis' AR tags modelled as
+  that sensor behaves) give `BrickDetections` from one frame; the belief over bricks across
+  views is `Tracks` (`update_tracks`, `remove_track`, `TrackSpec`).
 """
 
 from nbv import status
@@ -60,8 +63,10 @@ from nbv.metrics import (
     bricks_picked_percent,
     coverage_percent,
 )
+from nbv.perceivers import AbstractPerceiver, BrickDetections, SensorWorld, TagPerceiver
 from nbv.robot import RobotSpec, arm_base, camera_pose, intrinsics
 from nbv.select import BrickChoice, Selection, choose_brick, select_nbv, select_random
+from nbv.tracks import Tracks, TrackSpec, remove_track, update_tracks
 from nbv.truth import box_top_heights
 from nbv.utility import (
     FACTORS,
@@ -85,6 +90,14 @@ from nbv.utility import (
 )
 
 __all__ = [
+    "AbstractPerceiver",
+    "BrickDetections",
+    "SensorWorld",
+    "TagPerceiver",
+    "TrackSpec",
+    "Tracks",
+    "remove_track",
+    "update_tracks",
     "FACTORS",
     "FRONTIER_ONLY",
     "METHODS",

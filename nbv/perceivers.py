@@ -1,0 +1,249 @@
+"""Perceivers: what the robot learns of bricks from one rendered RGB-D frame.
+
+A perceiver turns one frame into `BrickDetections` (world frame). The robot's knowledge of
+bricks comes only from these; the renderer's object ids are the simulated *sensor's* physics
+(which pixels of which surface the camera saw), used here only where the modelled sensor would
+physically read them (a printed tag's pixels), never handed to the robot as such.
+
+**Interface** (equinox style, as optimistix's solvers): `AbstractPerceiver` names one method,
+`perceive(frame, world, key) -> BrickDetections`; a new perceiver is one class. `frame` is the
+rendered `scenes.render.RGBD` with its `scenes.camera.Camera`; `world` (`SensorWorld`) holds
+what the modelled sensor interacts with physically (the bricks' true poses and sizes, which a
+tag's printed pattern is attached to); a perceiver that works from the depth image alone ignores
+it.
+
+**`TagPerceiver`: the thesis' AR tags, modelled as the sensor behaves.** The thesis' bricks
+"have AR tags labelling for easy pose detection" (section 4.2.2) and gives no size or detector;
+this model states its own: every face of a brick carries a square tag of side `tag_size`
+(m; at most `tag_margin` of the face's shorter side), centred on the face. A tag is read when
+all of these hold:
+
+- it faces the camera: the angle between its outward normal `n` and the direction to the
+  camera is at most `max_angle` (rad; fiducial detectors lose tags seen obliquely);
+- it is in front of the camera and its four corners project inside the image;
+- it is large enough in the image: its projected area `A` (pixels², the shoelace area of the
+  projected corners) is at least `min_side_px²` (a detector needs a minimum number of pixels
+  per bit of the code);
+- it is unoccluded: at least `min_visible` of `A` is seen, counting the pixels whose ray hits
+  that brick (the render's object id, i.e. the physical surface) at a point inside the tag's
+  square on that face (within `face_tolerance` m of its plane).
+
+A brick whose tag is read is detected with its identity (the tag's code) and its pose with
+stated noise: the true centre plus `N(0, position_sigma²)` per axis (m) and the true rotation
+times `exp(N(0, rotation_sigma²) per axis)` (rad), drawn from `key`. Extents: the brick's
+(the tag's code names the brick, whose size the robot knows, as the thesis' robot did).
+At the loop's 72 x 96 camera (f = 72 px) a 0.15 m tag at 2 m is 5 px wide and is never read;
+at the D435's 640 x 480 (f = 447 px) it is 34 px wide.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from pose.rotation_averaging import quaternion_exp, quaternion_to_matrix
+from scenes.camera import Camera
+from scenes.render import RGBD
+
+__all__ = [
+    "AbstractPerceiver",
+    "BrickDetections",
+    "SensorWorld",
+    "TagPerceiver",
+    "tag_visibility",
+]
+
+# the six faces of a box: (local axis, sign)
+_FACES = ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0), (2, 1.0), (2, -1.0))
+
+
+class BrickDetections(eqx.Module):
+    """Bricks detected in one frame, in `D` slots (world frame, metres).
+
+    **Fields:** `centre` `float[D, 3]`; `rotation` `float[D, 3, 3]` (world from brick);
+    `extents` `float[D, 3]` (full box sizes); `ident` `int[D]` (the brick's identity where the
+    sensor reads one, e.g. a tag's code; `-1` unknown); `score` `float[D]` (in `[0, 1]`, the
+    weight of the detection in the belief); `valid` `bool[D]`. Invalid slots hold zeros and
+    the identity rotation.
+    """
+
+    centre: Float[Array, "D 3"]
+    rotation: Float[Array, "D 3 3"]
+    extents: Float[Array, "D 3"]
+    ident: Int[Array, " D"]
+    score: Float[Array, " D"]
+    valid: Bool[Array, " D"]
+
+
+class SensorWorld(eqx.Module):
+    """What a modelled sensor interacts with physically: the bricks' true `position`
+    `float[n, 3]`, world-from-brick `rotation` `float[n, 3, 3]`, full `extents` `float[n, 3]`
+    and `present` `bool[n]`. Only a perceiver's sensor model reads it."""
+
+    position: Float[Array, "n 3"]
+    rotation: Float[Array, "n 3 3"]
+    extents: Float[Array, "n 3"]
+    present: Bool[Array, " n"]
+
+
+class AbstractPerceiver(eqx.Module):
+    """A perceiver: one frame in, `BrickDetections` out (module docstring)."""
+
+    @abc.abstractmethod
+    def perceive(
+        self, frame: RGBD, camera: Camera, world: SensorWorld, key: Array
+    ) -> BrickDetections:
+        """Detections in the frame `frame` of `camera` (single frame, single camera)."""
+        raise NotImplementedError
+
+
+def _tag_geometry(world: SensorWorld, tag_size, tag_margin):
+    """Per brick and face: tag centre `(n, 6, 3)`, outward normal `(n, 6, 3)`, in-plane axes
+    `(n, 6, 2, 3)` and the tag's half side `(n, 6)` (m)."""
+    centres, normals, axes, halves = [], [], [], []
+    for axis, sign in _FACES:
+        others = [a for a in range(3) if a != axis]
+        n = sign * world.rotation[:, :, axis]
+        centres.append(world.position + n * world.extents[:, axis : axis + 1] / 2)
+        normals.append(n)
+        axes.append(
+            jnp.stack([world.rotation[:, :, others[0]], world.rotation[:, :, others[1]]], 1)
+        )
+        shorter = jnp.minimum(world.extents[:, others[0]], world.extents[:, others[1]])
+        halves.append(jnp.minimum(tag_size, tag_margin * shorter) / 2)
+    return (
+        jnp.stack(centres, 1),
+        jnp.stack(normals, 1),
+        jnp.stack(axes, 1),
+        jnp.stack(halves, 1),
+    )
+
+
+def tag_visibility(
+    frame: RGBD,
+    camera: Camera,
+    world: SensorWorld,
+    *,
+    tag_size,
+    tag_margin,
+    max_angle,
+    face_tolerance,
+) -> tuple[Float[Array, "n 6"], Float[Array, "n 6"], Bool[Array, "n 6"]]:
+    """Per brick and face: the tag's projected area `A` (pixels², 0 unless every corner is
+    in front of the camera and inside the image), its visible pixels (rays hitting that
+    brick inside the tag's square), and whether it faces the camera within `max_angle`.
+
+    **Arguments:** `frame` (one `RGBD`, `(H, W)`), `camera` (its camera), `world`; the tag
+    model's numbers (`TagPerceiver`).
+    """
+    dtype = frame.depth.dtype
+    c, n, ax, half = _tag_geometry(world, tag_size, tag_margin)
+    T = camera.T_world_cam.astype(dtype)
+    eye = T[:3, 3]
+    to_cam = eye[None, None, :] - c
+    dist = jnp.linalg.norm(to_cam, axis=-1)
+    facing = jnp.sum(n * to_cam, -1) >= jnp.cos(max_angle) * dist
+    # the corners in the camera frame, projected
+    signs = jnp.asarray([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype)
+    corners = c[:, :, None, :] + jnp.einsum("kj,nfjd->nfkd", signs, ax) * half[..., None, None]
+    local = (corners - eye[None, None, None, :]) @ T[:3, :3]  # (n, 6, 4, 3), camera frame
+    z = local[..., 2]
+    safe_z = jnp.where(z > 1e-6, z, 1.0)
+    K = camera.K.astype(dtype)
+    u = K[0, 0] * local[..., 0] / safe_z + K[0, 2]
+    v = K[1, 1] * local[..., 1] / safe_z + K[1, 2]
+    inside = (
+        (z > 1e-6)
+        & (u >= -0.5)
+        & (u <= camera.width - 0.5)
+        & (v >= -0.5)
+        & (v <= camera.height - 0.5)
+    )
+    shoelace = 0.5 * jnp.abs(
+        jnp.sum(u * jnp.roll(v, -1, axis=-1) - jnp.roll(u, -1, axis=-1) * v, axis=-1)
+    )
+    area = jnp.where(jnp.all(inside, axis=-1), shoelace, 0.0)
+    # the visible pixels: the ray's surface point on the hit brick, inside one of its tags
+    h, w = frame.depth.shape
+    vv, uu = jnp.meshgrid(jnp.arange(h, dtype=dtype), jnp.arange(w, dtype=dtype), indexing="ij")
+    x = (uu - K[0, 2]) / K[0, 0] * frame.depth
+    y = (vv - K[1, 2]) / K[1, 1] * frame.depth
+    p = jnp.stack([x, y, frame.depth], -1).reshape(-1, 3) @ T[:3, :3].T + eye[None, :]  # world
+    obj = frame.object.reshape(-1)
+    hit = frame.valid.reshape(-1) & (obj >= 0)
+    b = jnp.clip(obj, 0, world.position.shape[0] - 1)
+    rel = p[:, None, :] - c[b]  # (P, 6, 3)
+    off_plane = jnp.abs(jnp.sum(rel * n[b], -1))
+    along = jnp.einsum("pfd,pfkd->pfk", rel, ax[b])
+    on_tag = (
+        hit[:, None]
+        & (off_plane <= face_tolerance)
+        & jnp.all(jnp.abs(along) <= half[b][..., None], axis=-1)
+    )
+    visible = jax.ops.segment_sum(
+        on_tag.astype(dtype),
+        jnp.where(hit, b, world.position.shape[0]),
+        world.position.shape[0] + 1,
+    )[:-1]
+    return area, visible, facing
+
+
+class TagPerceiver(AbstractPerceiver):
+    """The thesis' AR tags, modelled (module docstring). Numbers are traced.
+
+    **Fields:** `tag_size` (m, default 0.15), `tag_margin` (share of a face's shorter side a
+    tag may take, 0.8), `max_angle` (rad, 60 degrees), `min_side_px` (pixels, 20: a tag's
+    projected area must be at least its square), `min_visible` (share of the projected area
+    seen, 0.9), `face_tolerance` (m, 0.01), `position_sigma` (m, 0.01), `rotation_sigma`
+    (rad, 0.02).
+    """
+
+    tag_size: float | Array = 0.15
+    tag_margin: float | Array = 0.8
+    max_angle: float | Array = 1.0471975511965976
+    min_side_px: float | Array = 20.0
+    min_visible: float | Array = 0.9
+    face_tolerance: float | Array = 0.01
+    position_sigma: float | Array = 0.01
+    rotation_sigma: float | Array = 0.02
+
+    def readable(self, frame: RGBD, camera: Camera, world: SensorWorld) -> Bool[Array, "n 6"]:
+        """Which brick faces' tags are read in this frame."""
+        area, visible, facing = tag_visibility(
+            frame,
+            camera,
+            world,
+            tag_size=self.tag_size,
+            tag_margin=self.tag_margin,
+            max_angle=self.max_angle,
+            face_tolerance=self.face_tolerance,
+        )
+        big = area >= jnp.asarray(self.min_side_px, area.dtype) ** 2
+        seen = visible >= self.min_visible * area
+        return facing & big & seen & (area > 0) & world.present[:, None]
+
+    def perceive(
+        self, frame: RGBD, camera: Camera, world: SensorWorld, key: Array
+    ) -> BrickDetections:
+        read = jnp.any(self.readable(frame, camera, world), axis=1)
+        n = world.position.shape[0]
+        dtype = world.position.dtype
+        kp, kr = jax.random.split(key)
+        centre = world.position + self.position_sigma * jax.random.normal(kp, (n, 3), dtype)
+        turn = quaternion_to_matrix(
+            quaternion_exp(self.rotation_sigma * jax.random.normal(kr, (n, 3), dtype))
+        )
+        rotation = world.rotation @ turn
+        eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotation.shape)
+        return BrickDetections(
+            centre=jnp.where(read[:, None], centre, 0),
+            rotation=jnp.where(read[:, None, None], rotation, eye),
+            extents=jnp.where(read[:, None], world.extents.astype(dtype), 0),
+            ident=jnp.where(read, jnp.arange(n, dtype=jnp.int32), -1),
+            score=read.astype(dtype),
+            valid=read,
+        )
