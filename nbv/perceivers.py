@@ -34,6 +34,18 @@ times `exp(N(0, rotation_sigma²) per axis)` (rad), drawn from `key`. Extents: t
 (the tag's code names the brick, whose size the robot knows, as the thesis' robot did).
 At the loop's 72 x 96 camera (f = 72 px) a 0.15 m tag at 2 m is 5 px wide and is never read;
 at the D435's 640 x 480 (f = 447 px) it is 34 px wide.
+
+**`System1Perceiver`: Chapter 5's System 1 on the depth image alone.** The frame's depth (and
+colour, for the hue filter) back-projected into a camera-frame cloud (`pose.from_depth`), then
+`pose.detect_surfaces` with the brick class's extents (`config.dims`, known as the thesis'
+bricks are): every surface that passes the rectangle test (or, with
+`partial_faces="visibility"`, was placed from its unoccluded edge) is a detection at its object
+centre (the face centre half the model depth inward) with the surface's frame (x along the
+face's longer edge, z into the brick), in the world through the camera's pose; its score is
+eq. 5.22's `s_f`; extents are the model's, ordered along that frame (the matched face's longer
+and shorter edges, then the depth behind it). No identity (`ident = -1`). A degraded frame
+(capacity overflow, unfinished region growing) gives no detections. It reads no ground truth:
+`world` is ignored.
 """
 
 from __future__ import annotations
@@ -45,7 +57,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from pose.cloud import from_depth
 from pose.rotation_averaging import quaternion_exp, quaternion_to_matrix
+from pose.system1 import System1Config, detect_surfaces
 from scenes.camera import Camera
 from scenes.render import RGBD
 
@@ -53,6 +67,7 @@ __all__ = [
     "AbstractPerceiver",
     "BrickDetections",
     "SensorWorld",
+    "System1Perceiver",
     "TagPerceiver",
     "tag_visibility",
 ]
@@ -246,4 +261,46 @@ class TagPerceiver(AbstractPerceiver):
             ident=jnp.where(read, jnp.arange(n, dtype=jnp.int32), -1),
             score=read.astype(dtype),
             valid=read,
+        )
+
+
+class System1Perceiver(AbstractPerceiver):
+    """System 1 on the frame's depth image (module docstring).
+
+    **Fields:** `config` (`pose.System1Config`; its `dims` are the brick class's extents, m;
+    static options stay static), `max_depth` (m, returns beyond are dropped, 3.0).
+    """
+
+    config: System1Config = System1Config(dims=(0.6, 0.2, 0.2))
+    max_depth: float = eqx.field(static=True, default=3.0)
+
+    def perceive(
+        self, frame: RGBD, camera: Camera, world: SensorWorld, key: Array
+    ) -> BrickDetections:
+        del world, key  # the depth image alone
+        dtype = frame.depth.dtype
+        cloud = from_depth(frame.depth, camera.K.astype(dtype), frame.rgb, max_depth=self.max_depth)
+        out = detect_surfaces(cloud, self.config)
+        s = out.surfaces
+        ok = (s.is_rectangle | s.placed) & s.valid & ~out.degraded
+        R_cam = s.frames.axes  # (C, 3, 3): x longer edge, z into the brick
+        centre_cam = s.centre + (s.depth / 2)[:, None] * R_cam[:, :, 2]
+        T = camera.T_world_cam.astype(dtype)
+        centre = centre_cam @ T[:3, :3].T + T[:3, 3][None, :]
+        rotation = jnp.einsum("ij,cjk->cik", T[:3, :3], R_cam)
+        dims = jnp.sort(jnp.asarray(self.config.dims, dtype))  # ascending
+        # the matched face's edges: the model dimensions other than the depth behind it
+        k = jnp.argmin(jnp.abs(dims[None, :] - s.depth[:, None]), axis=1)
+        rest = jnp.where(jnp.arange(3)[None, :] == k[:, None], -jnp.inf, dims[None, :])
+        a = jnp.max(rest, axis=1)
+        b = jnp.sort(rest, axis=1)[:, 1]  # the middle value: the other remaining edge
+        extents = jnp.stack([a, b, s.depth], axis=1)
+        eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotation.shape)
+        return BrickDetections(
+            centre=jnp.where(ok[:, None], centre, 0),
+            rotation=jnp.where(ok[:, None, None], rotation, eye),
+            extents=jnp.where(ok[:, None], extents, 0),
+            ident=jnp.full(ok.shape, -1, jnp.int32),
+            score=jnp.where(ok, s.scores[:, 3], 0).astype(dtype),
+            valid=ok,
         )

@@ -4,11 +4,13 @@
 frame's `nbv.perceivers.BrickDetections` in:
 
 1. **Association.** A detection with an identity (`ident >= 0`, a tag's code) joins the track
-   of that identity. One without is matched greedily, in the detections' order, to the nearest
-   unmatched live track of the same class (every extent within `class_tolerance` m, sorted, so
-   a brick's axes may be permuted) whose centre lies within `gate` m; no track within the gate:
-   a new track is born in the first free slot (none free: the detection is dropped and
-   `overflow` set).
+   of that identity. One without joins, in the detections' order, the nearest live track of
+   the same class (every extent within `class_tolerance` m, sorted, so a brick's axes may be
+   permuted) whose centre lies within `gate` m, also one that another detection of the frame
+   joined (System 1 reports each seen face of a brick, all at the brick's centre); no track
+   within the gate: a new track is born in the first free slot (none free: the detection is
+   dropped and `overflow` set). The gate must stay below the spacing of neighbouring bricks'
+   centres (0.2 m for bricks side by side) and above the detections' error.
 2. **Averaging.** A track's position is the score-weighted mean of its detections' centres
    (eq. 5.24 over the frames that saw it). Its rotation is the chordal L2 mean of eqs.
    5.25-5.28: the top eigenvector of `M = sum_t w_t q_t q_t^T` over its detections'
@@ -51,10 +53,10 @@ _SYMMETRIES = jnp.asarray(
 
 
 class TrackSpec(eqx.Module):
-    """The belief's numbers: `gate` (m, 0.3), `class_tolerance` (m, 0.05), `min_hits` (1),
+    """The belief's numbers: `gate` (m, 0.1), `class_tolerance` (m, 0.05), `min_hits` (1),
     `max_misses` (2), `max_range` (m, 3.5), `occlusion_margin` (m, 0.15)."""
 
-    gate: float | Array = 0.3
+    gate: float | Array = 0.1
     class_tolerance: float | Array = 0.05
     min_hits: int | Array = 1
     max_misses: int | Array = 2
@@ -158,7 +160,7 @@ def update_tracks(
             axis=1,
         )
         dist = jnp.linalg.norm(tr.position - centre[None, :], axis=1)
-        near = tr.alive & ~matched & same_class & (dist <= spec.gate) & (tr.ident < 0)
+        near = tr.alive & same_class & (dist <= spec.gate) & (tr.ident < 0)
         near = near & (ident < 0)
         any_ident = jnp.any(by_ident)
         nearest = jnp.argmin(jnp.where(near, dist, jnp.inf))

@@ -140,14 +140,24 @@ def test_tracks_gate_classes_identities_and_overflow():
     tr = Tracks.empty(3, jnp.float64)
     tr = update_tracks(tr, _det([[0.0, 0.0, 0.1], [1.0, 0.0, 0.1]]), cam, depth)
     assert np.asarray(tr.alive).tolist() == [True, True, False]
-    # 0.1 m from the first: joins it; 0.5 m from both: a new track; another class near the
+    # 0.05 m from the first: joins it; 0.5 m from both: a new track; another class near the
     # second: a new track, and no slot is left for it
-    tr = update_tracks(tr, _det([[0.1, 0.0, 0.1]]), cam, depth)
+    tr = update_tracks(tr, _det([[0.05, 0.0, 0.1]]), cam, depth)
     assert int(tr.hits[0]) == 2 and not bool(tr.alive[2])
     tr = update_tracks(tr, _det([[0.5, 0.5, 0.1]]), cam, depth)
     assert bool(tr.alive[2]) and not bool(tr.overflow)
     tr = update_tracks(tr, _det([[1.0, 0.05, 0.1]], extents=(1.2, 0.2, 0.2)), cam, depth)
     assert bool(tr.overflow) and int(tr.hits[1]) == 1
+    # two bricks side by side (centres 0.2 m apart) stay two tracks; two faces of one brick
+    # seen in the same frame (centres 1 cm apart) are one
+    pair = update_tracks(
+        Tracks.empty(3, jnp.float64), _det([[0, 0, 0.1], [0, 0.2, 0.1]]), cam, depth
+    )
+    assert np.asarray(pair.alive).tolist() == [True, True, False]
+    faces = update_tracks(
+        Tracks.empty(3, jnp.float64), _det([[0, 0, 0.1], [0, 0.01, 0.1]]), cam, depth
+    )
+    assert np.asarray(faces.alive).tolist() == [True, False, False] and int(faces.hits[0]) == 2
     # identities: a tag's code joins its own track wherever it is seen
     tr = Tracks.empty(2, jnp.float64)
     tr = update_tracks(tr, _det([[0.0, 0.0, 0.1]], ident=[7]), cam, depth)
@@ -213,3 +223,34 @@ def test_update_tracks_vmaps_like_a_loop(dtype):
             np.asarray(batched.position[i]), np.asarray(one.position), atol=1e-6
         )
         assert batched.position.dtype == dtype
+
+
+def test_system1_perceiver_finds_bricks_from_depth_alone():
+    from nbv.perceivers import System1Perceiver
+
+    m, q, world = _scene([((2.0, 0.0, 0.1), 0.4), ((2.2, 0.8, 0.1), -0.3)])
+    cam = realsense_d435(
+        height=240, width=320, T_world_cam=look_at([0.3, 0.2, 1.6], [2.0, 0.4, 0.1])
+    )
+    frame = render(m, q, cam)
+    p = System1Perceiver()
+    det = jax.jit(p.perceive)(frame, cam, world, jax.random.key(0))
+    # it reads no ground truth: a world of NaNs gives the same detections
+    nan_world = jax.tree.map(
+        lambda a: jnp.full_like(a, jnp.nan) if a.dtype.kind == "f" else a, world
+    )
+    same = jax.jit(p.perceive)(frame, cam, nan_world, jax.random.key(1))
+    np.testing.assert_array_equal(np.asarray(same.centre), np.asarray(det.centre))
+    # every surface it keeps is a face of one of the two bricks, placed at that brick's centre;
+    # the tracks merge the faces of a brick into one
+    v = np.asarray(det.valid)
+    assert v.sum() >= 2
+    truth = np.asarray(world.position)
+    err = np.linalg.norm(np.asarray(det.centre)[v][:, None] - truth[None], axis=2).min(1)
+    assert (err < 0.02).all()
+    tr = update_tracks(Tracks.empty(8, det.centre.dtype), det, cam, frame.depth)
+    alive = np.asarray(tr.alive)
+    assert alive.sum() == 2
+    pos = np.asarray(tr.position)[alive]
+    for t in truth:
+        assert np.linalg.norm(pos - t, axis=1).min() < 0.02
