@@ -21,8 +21,8 @@
   options the thesis did not have: uncovered picks, detours, closer rings);
 - learned weights: `Decision`, `surrogate`, `fit` (`TRAINABLE`: the weights it fits by default
   in `paper_figs`);
-- perception: perceivers (`AbstractPerceiver`, `TagPerceiver`: the thesis' AR tags modelled as
-  that sensor behaves) give `BrickDetections` from one frame; the belief over bricks across
+- perception: perceivers (`AbstractPerceiver`; `System1Perceiver`: Chapter 5's System 1 on the
+  depth image; `TagPerceiver`: the thesis' AR tags modelled as that sensor behaves) give `BrickDetections` from one frame; the belief over bricks across
   views is `Tracks` (`update_tracks`, `remove_track`, `TrackSpec`).
 """
 
@@ -63,7 +63,13 @@ from nbv.metrics import (
     bricks_picked_percent,
     coverage_percent,
 )
-from nbv.perceivers import AbstractPerceiver, BrickDetections, SensorWorld, TagPerceiver
+from nbv.perceivers import (
+    AbstractPerceiver,
+    BrickDetections,
+    SensorWorld,
+    System1Perceiver,
+    TagPerceiver,
+)
 from nbv.robot import RobotSpec, arm_base, camera_pose, intrinsics
 from nbv.select import BrickChoice, Selection, choose_brick, select_nbv, select_random
 from nbv.tracks import Tracks, TrackSpec, remove_track, update_tracks
@@ -93,6 +99,7 @@ __all__ = [
     "AbstractPerceiver",
     "BrickDetections",
     "SensorWorld",
+    "System1Perceiver",
     "TagPerceiver",
     "TrackSpec",
     "Tracks",
