@@ -22,8 +22,9 @@
 - learned weights: `Decision`, `surrogate`, `fit` (`TRAINABLE`: the weights it fits by default
   in `paper_figs`);
 - perception: perceivers (`AbstractPerceiver`; `System1Perceiver`: Chapter 5's System 1 on the
-  depth image; `TagPerceiver`: the thesis' AR tags modelled as that sensor behaves) give `BrickDetections` from one frame; the belief over bricks across
-  views is `Tracks` (`update_tracks`, `remove_track`, `TrackSpec`).
+  depth image; `TagPerceiver`: the thesis' AR tags modelled as that sensor behaves) give
+  `BrickDetections` from one frame; the belief over bricks across views is `Tracks`
+  (`update_tracks`, `remove_track`, `TrackSpec`).
 """
 
 from nbv import status
