@@ -89,6 +89,7 @@ _COARSE, _CANDIDATES, _SUBDIVISIONS, _LEVELS = 90, 4, 8, 5  # the search's defau
 _SHIFTS = 12  # mean-shift steps of a seen face
 _PEAK = 2.0  # a seen face's density mode is at least this many times the density 3 h inside
 _GRAZING = 0.5  # a face is seen by a camera within 60 degrees of its outward normal
+_CHUNK_ELEMENTS = 2**20  # projections (points x 4 x angles) evaluated at once
 
 
 def _final_spacing(coarse=_COARSE, subdivisions=_SUBDIVISIONS, levels=_LEVELS) -> float:
@@ -186,11 +187,28 @@ def footprint_rectangles(
     if criterion not in ("area", "perimeter"):
         raise ValueError(f"criterion must be 'area' or 'perimeter', got {criterion!r}")
 
-    def objective(angles):
+    def direct(angles):
         lo1, hi1, lo2, hi2 = _spans(q, seg, has, n_labels, angles)
         if criterion == "area":
             return (hi1 - lo1) * (hi2 - lo2)
         return (hi1 - lo1) + (hi2 - lo2)
+
+    # at most `_CHUNK_ELEMENTS` projections at once: a large cloud's angles are evaluated in
+    # chunks (`lax.map`), so the program's working memory stays small (on the CPU a working
+    # set beyond the allocator's mmap threshold is mapped afresh, and page-faulted, on every
+    # call)
+    per = max(1, _CHUNK_ELEMENTS // (4 * max(q.shape[0], 1)))
+
+    def objective(angles):
+        t = angles.shape[1]
+        if t <= per:
+            return direct(angles)
+        chunks = -(-t // per)
+        padded = jnp.concatenate(
+            [angles, jnp.broadcast_to(angles[:, -1:], (n_labels, chunks * per - t))], axis=1
+        )
+        out = lax.map(direct, padded.reshape(n_labels, chunks, per).transpose(1, 0, 2))
+        return out.transpose(1, 0, 2).reshape(n_labels, chunks * per)[:, :t]
 
     step = jnp.pi / 2 / coarse
     grid = jnp.arange(coarse, dtype=dtype) * step

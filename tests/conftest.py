@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 from pathlib import Path
 
@@ -58,3 +59,17 @@ def maybe_jit(request):
     if request.param == "jit":
         return lambda f, **kw: jax.jit(f, **kw)
     return lambda f, **kw: f
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """Drop every compiled program after each test module.
+
+    Each XLA:CPU executable keeps a few memory mappings for its JIT-compiled code, and a test
+    worker compiles thousands of programs: without this, one xdist worker passes the kernel's
+    `vm.max_map_count` (65,530) half-way through the suite and LLVM fails with "Cannot
+    allocate memory". Module-level jitted callables recompile when a later module calls them.
+    """
+    yield
+    jax.clear_caches()
+    gc.collect()
