@@ -60,7 +60,7 @@ from jaxtyping import Array, Bool, Float, Int
 from pose.cloud import from_depth
 from pose.rotation_averaging import quaternion_exp, quaternion_to_matrix
 from pose.system1 import System1Config, detect_surfaces
-from scenes.camera import Camera
+from scenes.camera import Camera, depth_to_points, project
 from scenes.render import RGBD
 
 __all__ = [
@@ -157,20 +157,16 @@ def tag_visibility(
     """
     dtype = frame.depth.dtype
     c, n, ax, half = _tag_geometry(world, tag_size, tag_margin)
-    T = camera.T_world_cam.astype(dtype)
-    eye = T[:3, 3]
+    camera = Camera(camera.K.astype(dtype), camera.T_world_cam.astype(dtype), *frame.depth.shape)
+    eye = camera.position
     to_cam = eye[None, None, :] - c
     dist = jnp.linalg.norm(to_cam, axis=-1)
     facing = jnp.sum(n * to_cam, -1) >= jnp.cos(max_angle) * dist
-    # the corners in the camera frame, projected
+    # the corners, projected
     signs = jnp.asarray([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype)
     corners = c[:, :, None, :] + jnp.einsum("kj,nfjd->nfkd", signs, ax) * half[..., None, None]
-    local = (corners - eye[None, None, None, :]) @ T[:3, :3]  # (n, 6, 4, 3), camera frame
-    z = local[..., 2]
-    safe_z = jnp.where(z > 1e-6, z, 1.0)
-    K = camera.K.astype(dtype)
-    u = K[0, 0] * local[..., 0] / safe_z + K[0, 2]
-    v = K[1, 1] * local[..., 1] / safe_z + K[1, 2]
+    uv, z = project(corners, camera)  # (n, 6, 4, 2), (n, 6, 4)
+    u, v = uv[..., 0], uv[..., 1]
     inside = (
         (z > 1e-6)
         & (u >= -0.5)
@@ -183,13 +179,10 @@ def tag_visibility(
     )
     area = jnp.where(jnp.all(inside, axis=-1), shoelace, 0.0)
     # the visible pixels: the ray's surface point on the hit brick, inside one of its tags
-    h, w = frame.depth.shape
-    vv, uu = jnp.meshgrid(jnp.arange(h, dtype=dtype), jnp.arange(w, dtype=dtype), indexing="ij")
-    x = (uu - K[0, 2]) / K[0, 0] * frame.depth
-    y = (vv - K[1, 2]) / K[1, 1] * frame.depth
-    p = jnp.stack([x, y, frame.depth], -1).reshape(-1, 3) @ T[:3, :3].T + eye[None, :]  # world
+    points, returned = depth_to_points(frame.depth, frame.valid, camera)
+    p = points.reshape(-1, 3)
     obj = frame.object.reshape(-1)
-    hit = frame.valid.reshape(-1) & (obj >= 0)
+    hit = returned.reshape(-1) & (obj >= 0)
     b = jnp.clip(obj, 0, world.position.shape[0] - 1)
     rel = p[:, None, :] - c[b]  # (P, 6, 3)
     off_plane = jnp.abs(jnp.sum(rel * n[b], -1))

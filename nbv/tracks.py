@@ -37,7 +37,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from nbv.perceivers import BrickDetections
 from pose.rotation_averaging import matrix_to_quaternion, quaternion_to_matrix
-from scenes.camera import Camera
+from scenes.camera import Camera, project
 
 __all__ = ["TrackSpec", "Tracks", "remove_track", "update_tracks"]
 
@@ -114,12 +114,8 @@ def _symmetric_closest(R, reference):
 
 def _expected_visible(position, camera: Camera, depth, spec: TrackSpec):
     """Which track centres the frame should have shown (module docstring, step 3)."""
-    T = camera.T_world_cam.astype(position.dtype)
-    local = (position - T[:3, 3][None, :]) @ T[:3, :3]
-    z = local[:, 2]
-    safe = jnp.where(z > 1e-6, z, 1.0)
-    u = camera.K[0, 0] * local[:, 0] / safe + camera.K[0, 2]
-    v = camera.K[1, 1] * local[:, 1] / safe + camera.K[1, 2]
+    uv, z = project(position, camera)
+    u, v = uv[:, 0], uv[:, 1]
     h, w = depth.shape
     inside = (z > 1e-6) & (z <= spec.max_range) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
     ui = jnp.clip(jnp.round(u), 0, w - 1).astype(jnp.int32)
