@@ -88,13 +88,16 @@ from nbv.gpis_adapter import (
     gpis_map_view,
     update_gpis_map,
 )
+from nbv.grasp import Grasp, GraspSpec, grasp
 from nbv.grid import GroundGrid
 from nbv.laser import LaserSpec, update_obstacles
 from nbv.learn import Decision
 from nbv.mapview import MapView
 from nbv.metrics import base_collides, base_overlap, bricks_picked_percent, surface_covered
+from nbv.perceivers import AbstractPerceiver, SensorWorld, TagPerceiver
 from nbv.robot import RobotSpec, camera_pose, intrinsics
 from nbv.select import Selection, choose_brick, select_nbv, select_random
+from nbv.tracks import Tracks, TrackSpec, remove_track, tracks_belief, update_tracks
 from nbv.truth import box_top_heights
 from nbv.utility import (
     BrickBelief,
@@ -129,10 +132,14 @@ __all__ = [
     "init_agent",
     "measure",
     "observe",
+    "perceive_bricks",
+    "perception_camera",
     "pick_brick",
     "plan",
     "run_episodes",
+    "see",
     "see_bricks",
+    "sensor_world",
     "thesis_loop",
     "true_height",
 ]
@@ -172,6 +179,15 @@ class EpisodeSpec(eqx.Module):
     of these stand-offs at which one has (`_scene_candidates`); with `pick_uncovered`, also
     when the ring's views reach only covered bricks and a closer ring reaches an uncovered one.
     `thesis_loop(spec)` switches the three off: the thesis' loop.
+
+    **Perception** (module docstring, "Perception"): `perceiver` (an
+    `nbv.perceivers.AbstractPerceiver`; default `TagPerceiver()`, the thesis' AR tags modelled;
+    None: the renderer's object ids, an oracle and an upper bound, no sensor), reading a frame
+    of `perception_size` (static ``(height, width)``; default the D435's 480 x 640, the same
+    field of view as the map's camera); `tracking` (`nbv.tracks.TrackSpec`: association gate,
+    confirmation, fading) over `track_slots` slots (static; default twice the scene's bricks);
+    `grasp` (`nbv.grasp.GraspSpec`: where a pick on the believed pose must land on the true
+    top face to lift it).
     """
 
     grid: GroundGrid
@@ -196,6 +212,11 @@ class EpisodeSpec(eqx.Module):
     pick_uncovered: bool = eqx.field(static=True, default=True)
     detours: tuple[float, ...] = eqx.field(static=True, default=(0.5, 1.0))
     close_in: tuple[float, ...] = eqx.field(static=True, default=(0.65, 0.5))
+    perceiver: AbstractPerceiver | None = TagPerceiver()
+    perception_size: tuple[int, int] = eqx.field(static=True, default=(480, 640))
+    tracking: TrackSpec = TrackSpec()
+    track_slots: int | None = eqx.field(static=True, default=None)
+    grasp: GraspSpec = GraspSpec()
 
 
 def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:
@@ -214,7 +235,8 @@ class AgentState(eqx.Module):
     has seen on the grid, `nbv.laser.update_obstacles`; all False without a laser); `visited`
     (the base positions it has looked from: the start and every pose a drive reached, and the
     views a drive could not reach; the frontier baseline's views avoid them, see `plan`; None:
-    not kept).
+    not kept); `tracks` (the belief's `nbv.tracks.Tracks` with a perceiver, of which `belief`
+    is the confirmed part; None with the oracle, whose `belief` slots are the bricks).
     """
 
     sim: SimState
@@ -225,6 +247,7 @@ class AgentState(eqx.Module):
     initial: Bool[Array, " n"]
     obstacles: Bool[Array, "H W"]
     visited: FailureMemory | None = None
+    tracks: Tracks | None = None
 
 
 class Frame(eqx.Module):
@@ -245,7 +268,11 @@ class CycleRecord(eqx.Module):
     `collision`; `picked` (the pick succeeded); `brick` (the brick picked, -1 none);
     `pick_status`; `falls`; `bricks_percent`, `coverage_percent` (cumulative, see
     `accumulate_coverage`) and `current_coverage_percent` (after the cycle); `healthy` (the
-    physics stayed healthy: discard scenes where it did not).
+    physics stayed healthy: discard scenes where it did not); `attempted` (a pick was aimed at a
+    believed brick); `pick_offset` (m, the aim's horizontal distance from the met top face's
+    centre, or from the nearest true one when none was met: the pose error at the pick, see
+    `nbv.grasp`); `phantoms` (believed bricks with no present true brick within the tracking
+    gate after the cycle: false positives of the belief).
     """
 
     pose: Float[Array, "3"]
@@ -260,6 +287,9 @@ class CycleRecord(eqx.Module):
     coverage_percent: Float[Array, ""]
     current_coverage_percent: Float[Array, ""]
     healthy: Bool[Array, ""]
+    attempted: Bool[Array, ""]
+    pick_offset: Float[Array, ""]
+    phantoms: Int[Array, ""]
 
 
 class EpisodeResult(NamedTuple):
@@ -287,8 +317,14 @@ def init_agent(
     """The agent at `pose` before its first observation; the pile is every present brick."""
     n = model.n_objects
     present = ~sim.removed & jnp.asarray(np.asarray(model.free))
-    # Nothing known yet, in the structure `see_bricks` returns (footprints or not).
-    belief = jax.tree.map(jnp.zeros_like, _known_bricks(model, sim, jnp.zeros(n, bool), spec))
+    if spec.perceiver is None:
+        # Nothing known yet, in the structure `see_bricks` returns (footprints or not).
+        tracks = None
+        belief = jax.tree.map(jnp.zeros_like, _known_bricks(model, sim, jnp.zeros(n, bool), spec))
+    else:
+        slots = 2 * n if spec.track_slots is None else spec.track_slots
+        tracks = Tracks.empty(slots, sim.qpos.dtype)
+        belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
     failures = FailureMemory.empty(spec.failure_capacity, sim.qpos.dtype)
     pose = jnp.asarray(pose, sim.qpos.dtype)
     obstacles = _scan(
@@ -297,7 +333,9 @@ def init_agent(
     # The start, then up to two entries a cycle (where it stood, and a view it could not
     # reach): the ring buffer forgets only past the budget.
     visited = FailureMemory.empty(2 * spec.cycles + 1, pose.dtype).add(pose[:2], jnp.bool_(True))
-    return AgentState(sim, pose, belief, failures, jnp.zeros(n, bool), present, obstacles, visited)
+    return AgentState(
+        sim, pose, belief, failures, jnp.zeros(n, bool), present, obstacles, visited, tracks
+    )
 
 
 def _scan(obstacles, truth, pose, spec: EpisodeSpec):
@@ -336,10 +374,76 @@ def observe(
     return Frame(depth, jnp.where(frame.valid, frame.object, -1), K, T)
 
 
+def perception_camera(pose: Float[Array, "3"], spec: EpisodeSpec, dtype=None) -> Camera:
+    """The camera of base `pose` at `spec.perception_size`: the map camera's pose and field of
+    view (focal lengths scaled by the size ratio, principal point at the image centre)."""
+    h, w = spec.perception_size
+    h0, w0 = spec.robot.image_size
+    robot = dataclasses.replace(
+        spec.robot,
+        fx=spec.robot.fx * (w / w0),
+        fy=spec.robot.fy * (h / h0),
+        image_size=(h, w),
+    )
+    dtype = pose.dtype if dtype is None else dtype
+    K = intrinsics(robot).astype(dtype)
+    return Camera(K, camera_pose(pose, robot).astype(dtype), h, w)
+
+
+def sensor_world(model: SceneModel, sim: SimState) -> SensorWorld:
+    """The bricks a modelled sensor interacts with physically (a tag's printed pattern)."""
+    present = ~sim.removed & jnp.asarray(np.asarray(model.free))
+    return SensorWorld(
+        object_positions(model, sim.qpos),
+        quat_to_matrix(object_quaternions(model, sim.qpos)),
+        jnp.asarray(model.extents, sim.qpos.dtype),
+        present,
+    )
+
+
+def perceive_bricks(
+    model: SceneModel, state: AgentState, key: Array, spec: EpisodeSpec
+) -> AgentState:
+    """One perception frame from the base's camera: rendered at `spec.perception_size` with the
+    depth noise of `spec.noise`, read by `spec.perceiver`, folded into the tracks; the belief
+    becomes their confirmed part (`nbv.tracks.tracks_belief`)."""
+    k_noise, k_read = jax.random.split(key)
+    camera = perception_camera(state.pose, spec, state.sim.qpos.dtype)
+    rgbd = render(model, state.sim.qpos, camera, max_depth=float(spec.robot.far))
+    if spec.noise is not None:
+        rgbd = add_depth_noise(k_noise, rgbd, camera, spec.noise)
+    rgbd = eqx.tree_at(lambda f: f.depth, rgbd, jnp.where(rgbd.valid, rgbd.depth, 0.0))
+    detections = spec.perceiver.perceive(rgbd, camera, sensor_world(model, state.sim), k_read)
+    tracks = update_tracks(state.tracks, detections, camera, rgbd.depth, spec.tracking)
+    belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
+    return eqx.tree_at(lambda s_: (s_.tracks, s_.belief), state, (tracks, belief))
+
+
+def see(
+    model: SceneModel, state: AgentState, frame: Frame, key: Array, spec: EpisodeSpec
+) -> AgentState:
+    """What the robot learns of bricks from a look: through `spec.perceiver`
+    (`perceive_bricks`; `frame`, the map's, is not read), or, with the oracle
+    (``perceiver=None``), from `frame`'s object ids (`see_bricks`)."""
+    if spec.perceiver is None:
+        belief = see_bricks(model, state.belief, state.sim, frame, spec)
+        return eqx.tree_at(lambda s_: s_.belief, state, belief)
+    return perceive_bricks(model, state, key, spec)
+
+
+def phantoms(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> Int[Array, ""]:
+    """Believed bricks with no present true brick within `spec.tracking.gate` of their centre."""
+    world = sensor_world(model, state.sim)
+    d = state.belief.position[:, None, :] - world.position[None, :, :]
+    near = (jnp.sum(d * d, -1) <= jnp.asarray(spec.tracking.gate) ** 2) & world.present[None, :]
+    return jnp.sum(state.belief.valid & ~jnp.any(near, axis=1)).astype(jnp.int32)
+
+
 def see_bricks(
     model: SceneModel, belief: BrickBelief, sim: SimState, frame: Frame, spec: EpisodeSpec
 ) -> BrickBelief:
-    """Bricks seen in `frame` (enough pixels) become known at their current true pose."""
+    """The oracle (``perceiver=None``, an upper bound): bricks whose object id covers enough
+    pixels of `frame` (`min_brick_pixels`) become known at their current true pose."""
     n = model.n_objects
     counts = jnp.sum(frame.object.reshape(-1)[:, None] == jnp.arange(n)[None, :], axis=0)
     seen = (counts >= spec.min_brick_pixels) & ~sim.removed
@@ -357,10 +461,11 @@ def _known_bricks(
 ) -> BrickBelief:
     """Every object at its current true pose (footprints too with `spec.pick_uncovered`)."""
     position = object_positions(model, sim.qpos)
-    if not spec.pick_uncovered:
-        return BrickBelief(position, valid)
     rotation = quat_to_matrix(object_quaternions(model, sim.qpos))
-    return BrickBelief.from_poses(position, rotation, jnp.asarray(model.extents), valid)
+    extents = jnp.asarray(model.extents, position.dtype)
+    if not spec.pick_uncovered:
+        return BrickBelief(position, valid, None, None, rotation, extents)
+    return BrickBelief.from_poses(position, rotation, extents, valid)
 
 
 def _ring_offer(cands: Candidates, belief: BrickBelief, robot: RobotSpec) -> Int[Array, ""]:
@@ -636,46 +741,83 @@ class PickOutcome(NamedTuple):
     status: Int[Array, ""]
     falls: Int[Array, ""]
     ok: Bool[Array, ""]
-    box: ObjectBox  # the picked brick where it was grasped (meaningless unless `success`)
+    box: ObjectBox  # the lifted brick as believed, where it was grasped (unless `success`)
+    grasp: Grasp
+    attempted: Bool[Array, ""]
 
 
 def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickOutcome:
-    """Pick the highest known reachable brick, re-settle the pile and count the falls."""
+    """Pick the highest believed reachable brick (`choose_brick`) on its believed pose, re-settle
+    the pile and count the falls.
+
+    The magnet aims at the believed top-face centre and lifts the true brick it meets there
+    when it lands within `spec.grasp`'s tolerances (`nbv.grasp.grasp`); otherwise the pick
+    fails and the scene is unchanged. Either way the believed brick leaves the belief (a failed
+    one is seen again if it is there) and a failure is recorded where the base stands.
+    """
     robot = spec.robot
     sim = state.sim
-    choice = choose_brick(state.pose, state.belief, robot)
+    belief = state.belief
+    choice = choose_brick(state.pose, belief, robot)
     b = jnp.maximum(choice.index, 0)
-    present = ~sim.removed & jnp.asarray(np.asarray(model.free))
-    truth = BrickBelief(object_positions(model, sim.qpos), present)
-    success = choice.valid & brick_reachable(state.pose, truth, robot)[b]
-    index = jnp.where(success, b, -1)
+    world = sensor_world(model, sim)
+    reach = brick_reachable(state.pose, BrickBelief(world.position, world.present), robot)
+    g = grasp(
+        belief.position[b],
+        belief.rotation[b],
+        belief.extents[b],
+        world.position,
+        world.rotation,
+        world.extents,
+        world.present,
+        reach,
+        choice.valid,
+        spec.grasp,
+    )
+    success = g.success
+    index = jnp.where(success, g.brick, -1)
     result = pick(model, sim, index, steps=spec.pick_steps, threshold=spec.fall_threshold)
     falls = jnp.where(success, result.falls, 0)
-    attempted = choice.valid & (jnp.arange(model.n_objects) == b)
-    belief = eqx.tree_at(lambda b_: b_.valid, state.belief, state.belief.valid & ~attempted)
-    picked = state.picked | (success & (jnp.arange(model.n_objects) == b))
+    n = model.n_objects
+    if state.tracks is None:
+        attempted = choice.valid & (jnp.arange(belief.valid.shape[0]) == b)
+        belief = eqx.tree_at(lambda b_: b_.valid, belief, belief.valid & ~attempted)
+        # the oracle's slots are the bricks: the lifted one leaves too
+        belief = eqx.tree_at(lambda b_: b_.valid, belief, belief.valid & ~(jnp.arange(n) == index))
+        tracks = None
+    else:
+        tracks = remove_track(state.tracks, jnp.where(choice.valid, b, -1))
+        belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
+    picked = state.picked | (jnp.arange(n) == index)
     failures = state.failures.add(state.pose[:2], ~success)
     # The pile changed: the laser scans it again from where the base stands.
     obstacles = _scan(
         state.obstacles, true_height(model, result.state, spec.grid), state.pose, spec
     )
     new = AgentState(
-        result.state, state.pose, belief, failures, picked, state.initial, obstacles, state.visited
+        result.state,
+        state.pose,
+        belief,
+        failures,
+        picked,
+        state.initial,
+        obstacles,
+        state.visited,
+        tracks,
     )
     code = jnp.where(choice.valid & ~success, status.NO_REACHABLE_BRICK, choice.status)
-    box = ObjectBox(
-        object_positions(model, sim.qpos)[b],
-        quat_to_matrix(object_quaternions(model, sim.qpos)[b]),
-        model.extents[b],
-    )
+    # what leaves the map with the lifted brick: its box as the robot believed it
+    box = ObjectBox(state.belief.position[b], state.belief.rotation[b], state.belief.extents[b])
     return PickOutcome(
         new,
         success,
-        jnp.where(success, b, -1).astype(jnp.int32),
+        index.astype(jnp.int32),
         code.astype(jnp.int32),
         falls.astype(jnp.int32),
         result.ok,
         box,
+        g,
+        choice.valid,
     )
 
 
@@ -754,7 +896,8 @@ class Stages:
         batched = {
             "true_height": jax.vmap(lambda sim: true_height(m, sim, s.grid)),
             "observe": jax.vmap(lambda sim, pose, k: observe(m, sim, pose, k, s)),
-            "see": jax.vmap(lambda b, sim, f: see_bricks(m, b, sim, f, s)),
+            "see": jax.vmap(lambda st, f, k: see(m, st, f, k, s)),
+            "phantoms": jax.vmap(lambda st: phantoms(m, st, s)),
             "plan": jax.vmap(lambda v, st, w: plan(v, st, w, s)),
             "plan_frontier": jax.vmap(
                 lambda v, st, w: plan(v, st, w, s, move_on=True, unvisited=True)
@@ -952,14 +1095,18 @@ def run_episodes(
     sensor_key = jax.vmap(lambda k: jax.random.fold_in(k, 1))(scene_keys)
     choice_key = jax.vmap(lambda k: jax.random.fold_in(k, 2))(scene_keys)
 
-    def look(state, sensor_key):
-        both = split_each(sensor_key)
-        frames = stages.observe(state.sim, state.pose, _place(both[:, 1], sharding))
-        return frames, both[:, 0]
+    fold_each = jax.jit(jax.vmap(lambda k: jax.random.fold_in(k, 3)))
 
-    frames, sensor_key = look(state, sensor_key)
-    maps, _ = update(maps, frames)
-    state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))
+    def look(state, maps, sensor_key):
+        # one key a look: the map frame's noise, and (folded) the perception frame's
+        both = split_each(sensor_key)
+        frame_keys = _place(both[:, 1], sharding)
+        frames = stages.observe(state.sim, state.pose, frame_keys)
+        maps, _ = update(maps, frames)
+        state = stages.see(state, frames, fold_each(frame_keys))
+        return state, maps, both[:, 0]
+
+    state, maps, sensor_key = look(state, maps, sensor_key)
     view = view_of(maps)
     _, covered, pile = stages.measure(state, view, stages.true_height(state.sim))
     covered_ever, pile_ever, initial_coverage, _ = stages.accumulate(covered, pile, covered, pile)
@@ -984,15 +1131,11 @@ def run_episodes(
         if record:
             decisions.append(stages.decision(view, cands, state, truth))
         state, collided = stages.drive(state, selection, cands, truth)
-        frames, sensor_key = look(state, sensor_key)
-        maps, _ = update(maps, frames)
-        state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))
+        state, maps, sensor_key = look(state, maps, sensor_key)
         outcome = stages.pick(state)
         state = outcome.state
         maps = forget(maps, outcome)
-        frames, sensor_key = look(state, sensor_key)
-        maps, _ = update(maps, frames)
-        state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))
+        state, maps, sensor_key = look(state, maps, sensor_key)
         view = view_of(maps)
         bricks, covered, pile = stages.measure(state, view, stages.true_height(state.sim))
         covered_ever, pile_ever, coverage, current = stages.accumulate(
@@ -1012,6 +1155,9 @@ def run_episodes(
                 coverage_percent=coverage,
                 current_coverage_percent=current,
                 healthy=outcome.ok,
+                attempted=outcome.attempted,
+                pick_offset=outcome.grasp.offset,
+                phantoms=stages.phantoms(state),
             )
         )
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *records) if records else None

@@ -36,10 +36,11 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from nbv.perceivers import BrickDetections
+from nbv.utility import BrickBelief
 from pose.rotation_averaging import matrix_to_quaternion, quaternion_to_matrix
 from scenes.camera import Camera, project
 
-__all__ = ["TrackSpec", "Tracks", "remove_track", "update_tracks"]
+__all__ = ["TrackSpec", "Tracks", "remove_track", "tracks_belief", "update_tracks"]
 
 # a box's rotational symmetries: the identity and the half turns about its x, y and z axes
 _SYMMETRIES = jnp.asarray(
@@ -220,3 +221,13 @@ def remove_track(tracks: Tracks, index: Int[Array, ""]) -> Tracks:
     """`tracks` without track `index` (a picked brick leaves the belief; `-1`: unchanged)."""
     drop = jnp.arange(tracks.alive.shape[0]) == index
     return eqx.tree_at(lambda t: t.alive, tracks, tracks.alive & ~drop)
+
+
+def tracks_belief(tracks: Tracks, spec: TrackSpec, footprints: bool = True) -> BrickBelief:
+    """The bricks the robot believes in: the confirmed tracks, at their averaged poses, with
+    their rotations and extents (and their footprints, `nbv.utility.footprints`, unless
+    `footprints` is False). Slots are track slots, not brick identities."""
+    valid = tracks.confirmed(spec)
+    if footprints:
+        return BrickBelief.from_poses(tracks.position, tracks.rotation, tracks.extents, valid)
+    return BrickBelief(tracks.position, valid, None, None, tracks.rotation, tracks.extents)

@@ -173,12 +173,17 @@ class BrickBelief(eqx.Module):
         `radius` (`float[B]`); see `footprints`. With them, `covered_bricks` can tell which
         bricks others rest on, and `pick_order` and `nbv.select.choose_brick` pass those over.
         Without them (None) no brick counts as covered.
+    - `rotation`, `extents` (optional): each brick's world-from-brick rotation
+        (`float[B, 3, 3]`) and full box extents (`float[B, 3]`, metres) as believed: where the
+        magnet aims (`nbv.grasp`). None: not known (no pick can be aimed).
     """
 
     position: Float[Array, "B 3"]
     valid: Bool[Array, " B"]
     half_axis: Float[Array, "B 2"] | None = None
     radius: Float[Array, " B"] | None = None
+    rotation: Float[Array, "B 3 3"] | None = None
+    extents: Float[Array, "B 3"] | None = None
 
     @classmethod
     def from_poses(
@@ -191,7 +196,7 @@ class BrickBelief(eqx.Module):
         """Known bricks with their footprints, from their poses (world-from-object `rotation`)
         and full box `extents` (metres)."""
         half_axis, radius = footprints(rotation, extents)
-        return cls(position, valid, half_axis, radius)
+        return cls(position, valid, half_axis, radius, rotation, extents)
 
 
 def footprints(

@@ -8,7 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -175,8 +174,7 @@ def test_a_pick_takes_the_brick_out_of_the_map(case):
     from nbv.episode import _empty_maps, init_agent
     from nbv.gpis_adapter import in_object_box
     from nbv.utility import UtilityWeights, footprints
-    from scenes import quat_to_matrix
-    from scenes.physics import object_positions, object_quaternions
+    from scenes.physics import object_positions
 
     stages, sims, start = case
     spec, model = stages.spec, stages.model
@@ -186,12 +184,16 @@ def test_a_pick_takes_the_brick_out_of_the_map(case):
     keys = jax.random.split(jax.random.PRNGKey(3), 1)
     frames = stages.observe(state.sim, state.pose, keys)
     maps = stages.update_map(maps, frames)
-    state = eqx.tree_at(lambda s: s.belief, state, stages.see(state.belief, state.sim, frames))
-    # Seen bricks are known with their footprints (the cover test's input) at their true poses.
+    state = stages.see(state, frames, keys)
+    # Bricks read (the tags) are believed with their footprints (the cover test's input), near
+    # their true poses (the tag model's 1 cm noise) and at their true sizes.
     seen = np.asarray(state.belief.valid[0])
     assert seen.any()
-    rotation = quat_to_matrix(object_quaternions(model, state.sim.qpos[0]))
-    half, radius = footprints(rotation, jnp.asarray(model.extents))
+    true = np.asarray(object_positions(model, state.sim.qpos[0]))
+    believed = np.asarray(state.belief.position[0])[seen]
+    gap = np.linalg.norm(believed[:, None] - true[None], axis=-1).min(1)
+    assert gap.max() < 0.05, gap
+    half, radius = footprints(state.belief.rotation[0], state.belief.extents[0])
     np.testing.assert_allclose(np.asarray(state.belief.half_axis[0])[seen], np.asarray(half)[seen])
     np.testing.assert_allclose(np.asarray(state.belief.radius[0])[seen], np.asarray(radius)[seen])
     weights = jax.tree.map(lambda w: jnp.full((1,), w, start.dtype), UtilityWeights())
@@ -201,10 +203,10 @@ def test_a_pick_takes_the_brick_out_of_the_map(case):
     assert state.belief.half_axis is not None and outcome.state.belief.half_axis is not None
     assert bool(outcome.success[0])
     b = int(outcome.brick[0])
-    np.testing.assert_allclose(
-        np.asarray(outcome.box.centre[0]), np.asarray(object_positions(model, state.sim.qpos[0]))[b]
-    )
+    # the box that leaves the map is the lifted brick as believed: near its true pose
+    assert np.linalg.norm(np.asarray(outcome.box.centre[0]) - true[b]) < 0.05
     np.testing.assert_allclose(np.asarray(outcome.box.extents[0]), np.asarray(model.extents)[b])
+    assert float(outcome.grasp.offset[0]) < 0.05
     box = jax.tree.map(lambda a: a[0], outcome.box)
     one = jax.tree.map(lambda a: a[0], maps)
 
