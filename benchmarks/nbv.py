@@ -268,7 +268,7 @@ def stage_breakdown(stages, sims, start, repeats):
         "plan (candidates + utility + argmax)": lambda: stages.plan(view, state, weights),
         "drive": lambda: stages.drive(state, selection, cands, truth),
         "observe (render)": lambda: stages.observe(state.sim, state.pose, keys),
-        "see bricks": lambda: stages.see(state.belief, state.sim, frames),
+        "see bricks (perceiver: render + read + tracks)": lambda: stages.see(state, frames, keys),
         "GPIS update (fusion)": lambda: stages.update_map(maps, frames),
         "pick (MJX re-settle x2)": lambda: stages.pick(state),
         "map view (GPIS queries)": lambda: stages.map_view(maps),

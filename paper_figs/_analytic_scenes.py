@@ -159,9 +159,7 @@ def camera_rays(K, shape, T_world_cam) -> tuple[np.ndarray, np.ndarray]:
     h, w = shape
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     K = np.asarray(K, np.float64)
-    d_cam = np.stack(
-        [(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1
-    )
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
     T = np.asarray(T_world_cam, np.float64)
     return T[:3, 3], d_cam @ T[:3, :3].T
 

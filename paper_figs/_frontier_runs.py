@@ -56,8 +56,6 @@ SETTINGS = {
 }
 
 
-
-
 def _summarise(runs, last) -> dict:
     """Per-detector arrays and the final map, without the large detector states."""
     return {

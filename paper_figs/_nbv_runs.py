@@ -8,6 +8,18 @@ small model for every experiment: six green bricks, dropped
 as one pile (case 1), two piles of three (case 2) or three piles of two (case 3), and the wall of
 section 4.3.2.2. Piles are dropped from a key per run and settled by MJX.
 
+**Perception.** The robot knows bricks only through a perceiver reading its 480 x 640 frames
+(`nbv.perceivers`): `PERCEIVERS` names them, ``"system1"`` (Chapter 5's System 1 on the depth
+image, the tables' main rows), ``"tag"`` (the thesis' AR tags, modelled) and ``"oracle"`` (the
+renderer's object ids at the exact poses: an upper bound, labelled so in every table).
+
+**Seeds.** The loop's options and defaults were chosen from failure analyses of runs 0-4 of each
+case: those are the *development* runs (`DEV_RUNS`). Tables report on *evaluation* runs
+(`EVAL_RUNS`, runs 200-204, fixed here before any of them was run and never used for tuning),
+and give the development runs beside them. Every arm of a comparison (method, perceiver,
+weights) of a slot runs on the same drop, start and keys (`slot_keys`), so differences are
+paired (`paired`: the mean difference, a bootstrap 95 % interval and a sign test).
+
 **Batches.** A run is a *slot* ``(case, run)``: its pile is dropped from a key of its own and
 its robot starts 2.4 m from the first pile, south of it, from a direction that turns with the
 run. The slots
@@ -34,6 +46,7 @@ from nbv.candidates import CandidateSpec
 from nbv.episode import EpisodeSpec, Stages, run_episodes
 from nbv.gpis_adapter import GPISMapSpec
 from nbv.grid import GroundGrid
+from nbv.perceivers import System1Perceiver, TagPerceiver
 from nbv.utility import UtilitySpec, UtilityWeights
 from paper_figs._cache import cached
 from scenes.bricks import GREEN
@@ -48,6 +61,15 @@ METHOD_NAMES = {
     "random": "(2) OctoMap + dynamic + random",
 }
 QUICK_BATCH = 4
+PERCEIVERS = {"system1": System1Perceiver(), "tag": TagPerceiver(), "oracle": None}
+PERCEIVER_NAMES = {
+    "system1": "System 1 perceiver",
+    "tag": "tag perceiver (AR tags modelled)",
+    "oracle": "object-id oracle (upper bound, no sensor)",
+}
+MAIN_PERCEIVER = "system1"
+DEV_RUNS = range(0, 5)  # tuned on
+EVAL_RUNS = range(200, 205)  # fixed before they ran, never tuned on
 SETTINGS = {
     True: dict(runs=1, cycles=5, pick_steps=100, settle_steps=1500, half=3.0, segments=24),
     False: dict(runs=5, cycles=24, pick_steps=300, settle_steps=3000, half=4.5, segments=50),
@@ -90,9 +112,9 @@ def case_model(k: int, quick: bool):
     return _MODELS[key]
 
 
-def episode_spec(quick: bool) -> EpisodeSpec:
+def episode_spec(quick: bool, perceiver: str = MAIN_PERCEIVER) -> EpisodeSpec:
     """The episode options of the experiments (the loop's own: `EpisodeSpec`'s defaults, with
-    uncovered picks, detours and the closer rings)."""
+    uncovered picks, detours and the closer rings) with the perceiver `PERCEIVERS[perceiver]`."""
     s = SETTINGS[quick]
     return EpisodeSpec(
         grid=GroundGrid.around([0.0, 0.0], s["half"], 0.1),
@@ -107,6 +129,7 @@ def episode_spec(quick: bool) -> EpisodeSpec:
         cycles=s["cycles"],
         pick_steps=s["pick_steps"],
         noise=D435,
+        perceiver=PERCEIVERS[perceiver],
     )
 
 
@@ -138,23 +161,24 @@ def spec_digest(spec) -> str:
     return h.hexdigest()[:12]
 
 
-def spec_tag(quick: bool) -> str:
-    """``quick`` or ``full``, a digest of every episode-spec field (`spec_digest`) and of the
-    library's source (`source_digest`): cached episodes of another spec (another stand-off, a
-    folder filled before the loop's defaults changed) or of other code are not read back."""
+def spec_tag(quick: bool, perceiver: str = MAIN_PERCEIVER) -> str:
+    """``quick`` or ``full``, a digest of every episode-spec field (`spec_digest`, the
+    perceiver's numbers too) and of the library's source (`source_digest`): cached episodes of
+    another spec (another stand-off, a folder filled before the loop's defaults changed) or of
+    other code are not read back."""
     mode = "quick" if quick else "full"
-    return f"{mode}_{spec_digest(episode_spec(quick))}_{source_digest()}"
+    return f"{mode}_{perceiver}_{spec_digest(episode_spec(quick, perceiver))}_{source_digest()}"
 
 
 _STAGES: dict = {}
 _SETTLE: dict = {}
 
 
-def stages_for(model, quick: bool) -> Stages:
-    """The compiled stages of a model (one set per model and setting)."""
-    key = (id(model), quick)
+def stages_for(model, quick: bool, perceiver: str = MAIN_PERCEIVER) -> Stages:
+    """The compiled stages of a model (one set per model, setting and perceiver)."""
+    key = (id(model), quick, perceiver)
     if key not in _STAGES:
-        _STAGES[key] = Stages(model, episode_spec(quick))
+        _STAGES[key] = Stages(model, episode_spec(quick, perceiver))
     return _STAGES[key]
 
 
@@ -237,8 +261,10 @@ def run_slots(
     weights: Sequence[UtilityWeights] | None = None,
     record: bool = False,
     cycles: int | None = None,
+    perceiver: str = MAIN_PERCEIVER,
 ) -> dict:
-    """Per-cycle records (numpy ``[T, slots]``) of `method` on the slots (cached as `name`).
+    """Per-cycle records (numpy ``[T, slots]``) of `method` on the slots (cached as `name`),
+    with the perceiver `PERCEIVERS[perceiver]`.
 
     `weights` are per slot (default: all 1). With ``record=True`` the NBV decisions come back
     too (``"decisions"``, leading axes ``[T, slots]``). In quick mode the slots run in batches
@@ -260,18 +286,19 @@ def run_slots(
                 quick,
                 record,
                 cycles,
+                perceiver,
             )
         )
     return _concat(parts)
 
 
-def _run_batch(out, name, slots, weights, method, quick, record, cycles) -> dict:
+def _run_batch(out, name, slots, weights, method, quick, record, cycles, perceiver) -> dict:
     real = len(slots)
     padded = pad_slots(list(slots), quick)
 
     def compute():
         model, _, _ = case_model(padded[0][0], quick)
-        stages = stages_for(model, quick)
+        stages = stages_for(model, quick, perceiver)
         sims = slot_piles(out, padded, quick)
         start = jnp.asarray(np.stack([start_pose(k, r, quick) for k, r in padded]), sims.qpos.dtype)
         w = list(weights) + [weights[-1]] * (len(padded) - real)
@@ -297,7 +324,7 @@ def _run_batch(out, name, slots, weights, method, quick, record, cycles) -> dict
             )
         return records
 
-    return cached(out, f"nbv_{spec_tag(quick)}_{name}_{method}", compute)
+    return cached(out, f"nbv_{spec_tag(quick, perceiver)}_{name}_{method}", compute)
 
 
 def _concat(parts: list[dict]) -> dict:
@@ -314,27 +341,47 @@ def _concat(parts: list[dict]) -> dict:
     return out
 
 
-def benchmark_slots(quick: bool) -> dict:
-    """Table 4.2's slots: ``{case: [(case, run), ...]}`` (quick: one run, two for case 2)."""
-    runs = SETTINGS[quick]["runs"]
-    slots = {k: [(k, r) for r in range(runs)] for k in CASES}
+def benchmark_slots(quick: bool, split: str = "eval") -> dict:
+    """Table 4.2's slots: ``{case: [(case, run), ...]}`` of the `split` (``"eval"``: `EVAL_RUNS`,
+    ``"dev"``: `DEV_RUNS`; quick: the first run of each case, two for case 2)."""
+    if split not in ("eval", "dev"):
+        raise ValueError(f"split must be 'eval' or 'dev', got {split!r}")
+    pool = list(EVAL_RUNS if split == "eval" else DEV_RUNS)
+    runs = pool[: SETTINGS[quick]["runs"]]
+    slots = {k: [(k, r) for r in runs] for k in CASES}
     if quick:  # the batch's fourth slot: a second run of case 2 (Fig. 4.5's spread)
-        slots[2].append((2, 1))
+        slots[2].append((2, pool[1]))
     return slots
 
 
-def benchmark_records(out: Path, quick: bool, methods: Sequence[str] = tuple(METHOD_NAMES)) -> dict:
-    """``{case: {method: records}}`` of Table 4.2 (ours with its decisions recorded).
+def benchmark_records(
+    out: Path,
+    quick: bool,
+    methods: Sequence[str] = tuple(METHOD_NAMES),
+    *,
+    split: str = "eval",
+    perceiver: str = MAIN_PERCEIVER,
+) -> dict:
+    """``{case: {method: records}}`` of Table 4.2 on the `split`'s slots with `perceiver` (ours
+    with its decisions recorded).
 
     `methods` picks a subset (the learned weights need ours alone); each method's batches are
     cached on their own, so a subset reads and writes the same caches as the whole.
     """
-    slots = benchmark_slots(quick)
+    slots = benchmark_slots(quick, split)
     res = {k: {} for k in CASES}
     for method in methods:
         if quick:  # every case in one batch: one compiled program for all
             flat = [s for k in CASES for s in slots[k]]
-            r = run_slots(out, "benchmark", flat, method, quick, record=(method == "ours"))
+            r = run_slots(
+                out,
+                f"benchmark_{split}",
+                flat,
+                method,
+                quick,
+                record=(method == "ours"),
+                perceiver=perceiver,
+            )
             start = 0
             for k in CASES:
                 part = slice(start, start + len(slots[k]))
@@ -343,7 +390,13 @@ def benchmark_records(out: Path, quick: bool, methods: Sequence[str] = tuple(MET
         else:
             for k in CASES:
                 res[k][method] = run_slots(
-                    out, f"benchmark_case{k}", slots[k], method, quick, record=(method == "ours")
+                    out,
+                    f"benchmark_{split}_case{k}",
+                    slots[k],
+                    method,
+                    quick,
+                    record=(method == "ours"),
+                    perceiver=perceiver,
                 )
     return res
 
@@ -364,3 +417,37 @@ def _part(records: dict, part: slice) -> dict:
 def mean_std(values) -> str:
     values = np.asarray(values, float)
     return f"{values.mean():.0f} ± {values.std():.1f}"
+
+
+def paired(a, b, *, resamples: int = 10000, seed: int = 0) -> dict:
+    """A paired comparison of `a` against `b` (one value per scene, same scenes and keys):
+    the mean difference ``a - b``, its bootstrap 95 % interval (percentile, `resamples` resamples
+    of the scenes, a fixed `seed`), and a two-sided sign test's p over the non-zero differences
+    (`scipy.stats.binomtest`; 1.0 when every difference is 0)."""
+    from scipy.stats import binomtest
+
+    d = np.asarray(a, float) - np.asarray(b, float)
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, (resamples, d.size))].mean(1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    wins, losses = int((d > 0).sum()), int((d < 0).sum())
+    p = binomtest(wins, wins + losses).pvalue if wins + losses else 1.0
+    return {
+        "mean": float(d.mean()),
+        "lo": float(lo),
+        "hi": float(hi),
+        "wins": wins,
+        "losses": losses,
+        "ties": int(d.size - wins - losses),
+        "p": float(p),
+        "n": int(d.size),
+    }
+
+
+def paired_text(stats: dict, unit: str = "") -> str:
+    """`paired`'s result as a table cell."""
+    return (
+        f"{stats['mean']:+.1f}{unit} [95% CI {stats['lo']:+.1f}, {stats['hi']:+.1f}]; "
+        f"{stats['wins']}/{stats['losses']}/{stats['ties']} win/loss/tie, sign test p = "
+        f"{stats['p']:.3f} (n = {stats['n']})"
+    )

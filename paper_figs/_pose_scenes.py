@@ -39,8 +39,6 @@ _render_one = jax.jit(render)
 _noisy = jax.jit(jax.vmap(add_depth_noise, in_axes=(0, None, None, None)))
 
 
-
-
 def camera(scenario, index: int) -> Camera:
     c = scenario.cameras
     return Camera(c.K[index], c.T_world_cam[index], c.height, c.width)

@@ -54,8 +54,10 @@ INIT_EYES = [(0.55, -0.5, 0.45), (-0.55, -0.5, 0.45), (0.0, 0.6, 0.5)]
 AFTER_EYES = [(0.45, -0.55, 0.5), (-0.3, 0.55, 0.5)]
 SURFACE_TOL = 0.01  # |d| below this reads as surface
 OCTO_LEAF = 0.03
-SETTINGS = {True: dict(width=160, height=120, probes=600), False: dict(width=640, height=480,
-                                                                        probes=3000)}
+SETTINGS = {
+    True: dict(width=160, height=120, probes=600),
+    False: dict(width=640, height=480, probes=3000),
+}
 
 
 def frames(scene, eyes, K, shape):
@@ -68,9 +70,18 @@ def frames(scene, eyes, K, shape):
 
 def new_map():
     return create_map(
-        LOWER, UPPER, kernel=Matern32(0.04), field=ClassicField(), cell=0.05, leaf_per_cell=4,
-        max_points=16384, max_clusters=2048, cluster_points=24, refit_batch=128,
-        query_block=64, dtype=jnp.float64,
+        LOWER,
+        UPPER,
+        kernel=Matern32(0.04),
+        field=ClassicField(),
+        cell=0.05,
+        leaf_per_cell=4,
+        max_points=16384,
+        max_clusters=2048,
+        cluster_points=24,
+        refit_batch=128,
+        query_block=64,
+        dtype=jnp.float64,
     )
 
 
@@ -95,8 +106,9 @@ class OctoMapBaseline:
         o, d = camera_rays(K, depth.shape, T)
         ok = depth > 0
         points = (o + depth[..., None] * d)[ok]
-        self.tree.insertPointCloud(np.ascontiguousarray(points, np.float64),
-                                   np.asarray(o, np.float64))
+        self.tree.insertPointCloud(
+            np.ascontiguousarray(points, np.float64), np.asarray(o, np.float64)
+        )
 
     def occupied(self, x):
         out = np.zeros(len(x), bool)
@@ -129,8 +141,9 @@ def probes(scene, after, brick, K, rng, n):
     p = np.concatenate(pts)
     p = p[rng.choice(len(p), size=min(n, len(p)), replace=False)]
     eps = 1e-5
-    grad = np.stack([(sdf(scene, p + eps * e) - sdf(scene, p - eps * e)) / (2 * eps)
-                     for e in np.eye(3)], 1)
+    grad = np.stack(
+        [(sdf(scene, p + eps * e) - sdf(scene, p - eps * e)) / (2 * eps) for e in np.eye(3)], 1
+    )
     nrm = grad / np.linalg.norm(grad, axis=1, keepdims=True)
     near = np.concatenate([p + off * nrm for off in (-0.01, 0.0, 0.01)])
     q, _ = sample_box_surface(brick, 4 * n, rng)
@@ -188,44 +201,78 @@ def _run(quick: bool, out: Path) -> list[Row]:
     lifted = lifted[kd.query(lifted)[0] < float(seen.leaf)]
     truth_lifted = sdf(after_scene, lifted)
     octo_lifted = [o[kd.query(lifted_all)[0] < float(seen.leaf)] for o in octo_lifted]
-    est = {name: (gpis_distance(ms[-1], near), gpis_distance(ms[-1], lifted))
-           for name, ms in maps.items()}
+    est = {
+        name: (gpis_distance(ms[-1], near), gpis_distance(ms[-1], lifted))
+        for name, ms in maps.items()
+    }
     est["fresh"] = (gpis_distance(fresh, near), gpis_distance(fresh, lifted))
     est["OctoMap"] = (octo.signed_distance(near), octo.signed_distance(lifted))
     err = {k: (np.abs(v[0] - truth_near), np.abs(v[1] - truth_lifted)) for k, v in est.items()}
-    surface = {name: [float(np.mean(np.abs(gpis_distance(m, lifted)) < SURFACE_TOL))
-                      for m in ms[1:]] for name, ms in maps.items()}
+    surface = {
+        name: [float(np.mean(np.abs(gpis_distance(m, lifted)) < SURFACE_TOL)) for m in ms[1:]]
+        for name, ms in maps.items()
+    }
     surface["OctoMap"] = [float(np.mean(o)) for o in octo_lifted]
 
     fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(12, 4.2))
     names = list(err)
     ax_a.boxplot([1e3 * err[k][0] for k in names], tick_labels=names, showfliers=False)
-    ax_a.set(ylabel="|signed distance error| (mm)",
-             title="near the remaining surfaces (-1, 0, +1 cm)")
+    ax_a.set(
+        ylabel="|signed distance error| (mm)", title="near the remaining surfaces (-1, 0, +1 cm)"
+    )
     x = np.arange(len(surface))
     for i, step in enumerate(("after 1 frame", "after 2 frames")):
-        ax_b.bar(x + (i - 0.5) * 0.35, [100 * surface[k][i] for k in surface], 0.35,
-                 label=step)
-    ax_b.set(xticks=x, xticklabels=list(surface), ylabel="% of probes read as surface",
-             title="probes on the lifted brick")
+        ax_b.bar(x + (i - 0.5) * 0.35, [100 * surface[k][i] for k in surface], 0.35, label=step)
+    ax_b.set(
+        xticks=x,
+        xticklabels=list(surface),
+        ylabel="% of probes read as surface",
+        title="probes on the lifted brick",
+    )
     ax_b.legend()
     fig.tight_layout()
     fig.savefig(out / "fig4_6.png", dpi=120)
     plt.close(fig)
 
     rows = []
-    thesis_err = {"dynamic": "insignificant vs GPisMap on step 2 (Fig. 4.6e)",
-                  "static": "(GPisMap keeps the brick)", "fresh": "reference (GPisMap, step 2)",
-                  "OctoMap": "worse than dynamic GPIS (Fig. 4.6e)"}
+    thesis_err = {
+        "dynamic": "insignificant vs GPisMap on step 2 (Fig. 4.6e)",
+        "static": "(GPisMap keeps the brick)",
+        "fresh": "reference (GPisMap, step 2)",
+        "OctoMap": "worse than dynamic GPIS (Fig. 4.6e)",
+    }
     for k in names:
-        rows.append(Row("4.6e", f"mean |SDF error| near surfaces, {k}", thesis_err[k],
-                        f"{1e3 * np.mean(err[k][0]):.2f} mm",
-                        f"at the lifted brick: {1e3 * np.mean(err[k][1]):.1f} mm"))
-    thesis_share = {"dynamic": "goal 0 % after one frame", "static": "100 % (GPisMap)",
-                    "OctoMap": "(not in the thesis)"}
+        rows.append(
+            Row(
+                "4.6e",
+                f"mean |SDF error| near surfaces, {k}",
+                thesis_err[k],
+                f"{1e3 * np.mean(err[k][0]):.2f} mm",
+                f"at the lifted brick: {1e3 * np.mean(err[k][1]):.1f} mm",
+            )
+        )
+    thesis_share = {
+        "dynamic": "goal 0 % after one frame",
+        "static": "100 % (GPisMap)",
+        "OctoMap": "(not in the thesis)",
+    }
     for k, (one, two) in surface.items():
-        rows.append(Row("4.6c", f"lifted-brick probes read as surface, {k}", thesis_share[k],
-                        f"{100 * one:.0f} % / {100 * two:.0f} %", "after 1 / 2 frames"))
-    rows.append(Row("4.6", "dynamic map update time per frame (CPU)", "(not reported)",
-                    f"{np.median(seconds):.2f} s", f"{cfg['width']}x{cfg['height']} frames"))
+        rows.append(
+            Row(
+                "4.6c",
+                f"lifted-brick probes read as surface, {k}",
+                thesis_share[k],
+                f"{100 * one:.0f} % / {100 * two:.0f} %",
+                "after 1 / 2 frames",
+            )
+        )
+    rows.append(
+        Row(
+            "4.6",
+            "dynamic map update time per frame (CPU)",
+            "(not reported)",
+            f"{np.median(seconds):.2f} s",
+            f"{cfg['width']}x{cfg['height']} frames",
+        )
+    )
     return rows

@@ -50,9 +50,18 @@ SETTINGS = {
 
 def build_map(field, frames, K, cluster_points):
     m = create_map(
-        [-0.16] * 3, [0.16] * 3, kernel=Matern32(0.04), field=field, cell=0.05,
-        leaf_per_cell=4, max_points=8192, max_clusters=1024, cluster_points=cluster_points,
-        refit_batch=96, query_block=64, dtype=jnp.float64,
+        [-0.16] * 3,
+        [0.16] * 3,
+        kernel=Matern32(0.04),
+        field=field,
+        cell=0.05,
+        leaf_per_cell=4,
+        max_points=8192,
+        max_clusters=1024,
+        cluster_points=cluster_points,
+        refit_batch=96,
+        query_block=64,
+        dtype=jnp.float64,
     )
     seconds = []
     for depth, T in frames:
@@ -70,8 +79,9 @@ def distance(m, x, batch=8192):
         part = x[i : i + batch]
         pad = np.concatenate([part, np.zeros((batch - len(part), 3))])
         out.append(query_map(m, pad))
-    return type(out[0])(*(np.concatenate([np.asarray(o[k]) for o in out])[: len(x)]
-                          for k in range(len(out[0]))))
+    return type(out[0])(
+        *(np.concatenate([np.asarray(o[k]) for o in out])[: len(x)] for k in range(len(out[0])))
+    )
 
 
 def zero_crossings(m, directions, r_lo=0.08, r_hi=0.12, step=0.001, iterations=20):
@@ -139,8 +149,12 @@ def _run(quick: bool, out: Path) -> list[Row]:
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
     for ax, name in zip(axes[:2], slices, strict=True):
         xs, d, var = slices[name]
-        im = ax.imshow(np.clip(d, -0.05, 0.05), extent=(xs[0], xs[-1], xs[0], xs[-1]),
-                       origin="lower", cmap="RdBu")
+        im = ax.imshow(
+            np.clip(d, -0.05, 0.05),
+            extent=(xs[0], xs[-1], xs[0], xs[-1]),
+            origin="lower",
+            cmap="RdBu",
+        )
         ax.contour(xs, xs, d, levels=[0.0], colors="k", linewidths=1)
         ax.add_patch(plt.Circle((0, 0), SPHERE.radius, fill=False, ls="--", color="g"))
         ax.set_title(f"{name}: signed distance, z = 0 (dashed: truth)")
@@ -149,10 +163,19 @@ def _run(quick: bool, out: Path) -> list[Row]:
     width = 0.35
     x = np.arange(len(OFFSETS))
     for i, name in enumerate(results):
-        ax.bar(x + (i - 0.5) * width, [1e3 * results[name]["field"][o] for o in OFFSETS],
-               width, label=name)
-    ax.set(xticks=x, xticklabels=[f"{100 * o:+.0f} cm" for o in OFFSETS], yscale="log",
-           ylabel="mean |distance error| (mm)", title="field error off the surface")
+        ax.bar(
+            x + (i - 0.5) * width,
+            [1e3 * results[name]["field"][o] for o in OFFSETS],
+            width,
+            label=name,
+        )
+    ax.set(
+        xticks=x,
+        xticklabels=[f"{100 * o:+.0f} cm" for o in OFFSETS],
+        yscale="log",
+        ylabel="mean |distance error| (mm)",
+        title="field error off the surface",
+    )
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "gpis_sphere.png", dpi=120)
@@ -161,18 +184,42 @@ def _run(quick: bool, out: Path) -> list[Row]:
     size = f"{cfg['width']}x{cfg['height']}"
     rows = []
     for name, r in results.items():
-        rows.append(Row("GPisMap sphere", f"zero-crossing radius RMSE, {name}", "0.23 mm (GPisMap)",
-                        f"{1e3 * r['rmse']:.3f} mm", f"{100 * r['found']:.0f} % of "
-                        f"{cfg['rays']} rays cross zero; {size} noise-free frames, "
-                        f"{cfg['cluster_points']} points per cluster"))
-        rows.append(Row("GPisMap sphere", f"median normal error, {name}", "0.7° (GPisMap)",
-                        f"{r['normal']:.2f}°"))
+        rows.append(
+            Row(
+                "GPisMap sphere",
+                f"zero-crossing radius RMSE, {name}",
+                "0.23 mm (GPisMap)",
+                f"{1e3 * r['rmse']:.3f} mm",
+                f"{100 * r['found']:.0f} % of "
+                f"{cfg['rays']} rays cross zero; {size} noise-free frames, "
+                f"{cfg['cluster_points']} points per cluster",
+            )
+        )
+        rows.append(
+            Row(
+                "GPisMap sphere",
+                f"median normal error, {name}",
+                "0.7° (GPisMap)",
+                f"{r['normal']:.2f}°",
+            )
+        )
         for off in OFFSETS:
-            rows.append(Row("GPisMap sphere", f"field error at {100 * off:+.0f} cm, {name}",
-                            "classic field metric only within a few mm (issue)",
-                            f"{1e3 * r['field'][off]:.2f} mm"))
+            rows.append(
+                Row(
+                    "GPisMap sphere",
+                    f"field error at {100 * off:+.0f} cm, {name}",
+                    "classic field metric only within a few mm (issue)",
+                    f"{1e3 * r['field'][off]:.2f} mm",
+                )
+            )
     first, rest = times["classic"][0], np.median(times["classic"][1:])
-    rows.append(Row("GPisMap sphere", f"fusion time per {size} frame (CPU, classic)",
-                    "1.8 s per 640x480 frame (GPisMap, 2-core CPU)",
-                    f"{rest:.2f} s", f"first frame {first:.1f} s including compilation"))
+    rows.append(
+        Row(
+            "GPisMap sphere",
+            f"fusion time per {size} frame (CPU, classic)",
+            "1.8 s per 640x480 frame (GPisMap, 2-core CPU)",
+            f"{rest:.2f} s",
+            f"first frame {first:.1f} s including compilation",
+        )
+    )
     return rows

@@ -7,7 +7,7 @@ Only the four weights a one-decision surrogate informs are fitted (`nbv.learn.TR
 travel and the failure penalty stay hand-set. Training decisions are every NBV decision of ours
 in Table 4.2's runs (the hand-set weights); case 3's decisions are held back for early stopping
 (the step with the best validation objective is kept, the hand-set weights if none beats them);
-the fitted weights then run on held-out scenes (new drops) beside the hand-set ones, same
+the fitted weights then run on the evaluation runs (`EVAL_RUNS`, never tuned on) beside the hand-set ones, same
 scenes, same budget, same loop (`EpisodeSpec`'s defaults: uncovered picks, the base's detours
 round seen obstacles, the closer rings of candidates when the regular one offers no brick in
 reach; at thesis size, without the detours one held-out run's base stood trapped by a seen
@@ -32,10 +32,13 @@ from nbv.learn import TRAINABLE, fit, mean_surrogate  # noqa: E402
 from nbv.utility import FACTORS, THESIS_NAMES, UtilityWeights  # noqa: E402
 from paper_figs._nbv_runs import (  # noqa: E402
     CASES,
+    EVAL_RUNS,
     SETTINGS,
     benchmark_records,
     cached,
     episode_spec,
+    paired,
+    paired_text,
     run_slots,
     spec_tag,
 )
@@ -54,7 +57,8 @@ def learned(out: Path, quick: bool) -> dict:
     spec = episode_spec(quick)
 
     def compute():
-        res = benchmark_records(out, quick, methods=("ours",))  # the baselines are not needed
+        # trained on the development runs' decisions (the baselines are not needed)
+        res = benchmark_records(out, quick, methods=("ours",), split="dev")
         parts = [_flatten(res[k]["ours"]["decisions"]) for k in CASES]
         train = jax.tree.map(lambda *a: jnp.concatenate(a), *parts[:2])
         held_back = parts[2]  # case 3's decisions validate (early stopping)
@@ -89,10 +93,11 @@ def run(quick: bool, out: Path) -> list[Row]:
     out.mkdir(parents=True, exist_ok=True)
     fitted = learned(out, quick)
     weights = UtilityWeights.from_array(jnp.asarray(fitted["weights"]))
+    runs = list(EVAL_RUNS)
     if quick:  # two held-out scenes, each with both weightings: one batch of four
-        held = {1: [(1, 10)], 2: [(2, 10)]}
+        held = {1: [(1, runs[0])], 2: [(2, runs[0])]}
     else:
-        held = {k: [(k, 10 + r) for r in range(SETTINGS[quick]["runs"])] for k in CASES}
+        held = {k: [(k, r) for r in runs[: SETTINGS[quick]["runs"]]] for k in CASES}
     hand_b, learn_b, hand_m, learn_m = [], [], [], []
     groups = [sum(held.values(), [])] if quick else list(held.values())
     for g, slots in enumerate(groups):
@@ -101,7 +106,7 @@ def run(quick: bool, out: Path) -> list[Row]:
         tag = "_".join(f"{w:.3f}" for w in fitted["weights"])
         r = run_slots(
             out,
-            f"heldout{g}_{tag}_detours_close",  # as the first runs with the options: same keys
+            f"heldout_eval{g}_{tag}",
             slots + slots,
             "ours",
             quick,
@@ -164,17 +169,15 @@ def run(quick: bool, out: Path) -> list[Row]:
             "learned",
             "held-out bricks %: learned vs hand-set",
             "learned >= hand-set",
-            f"{learn_b.mean():.0f} vs {hand_b.mean():.0f} "
-            f"({learn_b.mean() - hand_b.mean():+.1f} points)",
-            note,
+            f"{learn_b.mean():.0f} vs {hand_b.mean():.0f}",
+            f"{note}; learned minus hand-set: {paired_text(paired(learn_b, hand_b), ' points')}",
         ),
         Row(
             "learned",
             "held-out map %: learned vs hand-set",
             "learned >= hand-set",
-            f"{learn_m.mean():.0f} vs {hand_m.mean():.0f} "
-            f"({learn_m.mean() - hand_m.mean():+.1f} points)",
-            note,
+            f"{learn_m.mean():.0f} vs {hand_m.mean():.0f}",
+            f"{note}; learned minus hand-set: {paired_text(paired(learn_m, hand_m), ' points')}",
         ),
     ]
     return rows

@@ -4,7 +4,10 @@ Case 1 (one pile; `paper_figs._nbv_runs`), every variant run on the same settled
 poses and budget; a factor is removed by setting its weight to 0 (`UtilityWeights.without`),
 which makes it neutral in the product of normalised scores. All variants run as one batch (the
 weights are per scene). Reported per variant: bricks picked (mean count), map coverage (%), falls
-(mean count per run) and whether any run collided.
+(mean count per run) and whether any run collided. The runs are case 1's evaluation runs
+(`EVAL_RUNS`, never tuned on) with the main perceiver (System 1: the robot knows bricks only
+from its frames); every variant of a run shares its drop, start and keys, so each variant is
+compared with the full utility paired, run by run.
 """
 
 from __future__ import annotations
@@ -18,7 +21,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from nbv.utility import FACTORS, THESIS_NAMES, UtilityWeights  # noqa: E402
-from paper_figs._nbv_runs import SETTINGS, run_slots  # noqa: E402
+from paper_figs._nbv_runs import (  # noqa: E402
+    EVAL_RUNS,
+    MAIN_PERCEIVER,
+    PERCEIVER_NAMES,
+    SETTINGS,
+    paired,
+    paired_text,
+    run_slots,
+)
 from paper_figs.registry import Row  # noqa: E402
 
 TITLE = "Table 4.1: ablation of the utility factors"
@@ -44,11 +55,11 @@ def ablation(out: Path, quick: bool) -> dict:
     full = UtilityWeights()
     slots, weights, owner = [], [], []
     for v in VARIANTS:
-        for r in range(runs[v]):
+        for r in list(EVAL_RUNS)[: runs[v]]:
             slots.append((CASE, r))
             weights.append(full if v == "none" else full.without(v))
             owner.append(v)
-    r = run_slots(out, "ablation", slots, "ours", quick, weights=weights)
+    r = run_slots(out, "ablation_eval", slots, "ours", quick, weights=weights)
     owner = np.asarray(owner)
     pick = {v: owner == v for v in VARIANTS}
     return {
@@ -93,8 +104,18 @@ def run(quick: bool, out: Path) -> list[Row]:
             "Y" if a["collision"][variant].any() else "N",
         )
         note = (
-            f"case {CASE}, {a['bricks']} bricks, {a['runs'][variant]} run(s) x {s['cycles']} cycles"
+            f"case {CASE}, {a['bricks']} bricks, {a['runs'][variant]} run(s) x {s['cycles']} "
+            f"cycles, evaluation runs, {PERCEIVER_NAMES[MAIN_PERCEIVER]}"
         )
+        if variant != "none":
+            n = a["runs"][variant]  # its runs are the full utility's first n, paired
+            full_p = np.asarray(a["picked"]["none"][:n], float)
+            full_f = np.asarray(a["falls"]["none"][:n], float)
+            note += (
+                f"; full minus this, bricks #: "
+                f"{paired_text(paired(full_p, a['picked'][variant]))}; falls #: "
+                f"{paired_text(paired(a['falls'][variant], full_f))} (this minus full)"
+            )
         rows.append(
             Row(
                 "4.1",

@@ -1,9 +1,18 @@
 """Table 4.2 regenerated: bricks picked and map coverage, ours against the two OctoMap baselines.
 
-Three scenarios like Fig. 4.4 (`paper_figs._nbv_runs`), five runs each (quick: two), the same
-scenes, start poses and budget of cycles for every method; mean ± standard deviation over the
-runs of the bricks picked (% of the pile) and the map coverage (% of the pile's top surface the
-map has held within 5 cm) at the end of the budget.
+Three scenarios like Fig. 4.4 (`paper_figs._nbv_runs`), five runs each (quick: one, two for
+case 2), the same scenes, start poses, keys and budget of cycles for every method; mean ±
+standard deviation over the runs of the bricks picked (% of the pile) and the map coverage (% of
+the pile's top surface the map has held within 5 cm) at the end of the budget.
+
+The robot knows bricks only through its perceiver (`PERCEIVERS`): the main rows are System 1's
+on the 480 x 640 depth frame; the tag perceiver (the thesis' AR tags, modelled) and the
+object-id oracle (an upper bound, no sensor) follow. Each pick aims at the believed pose and
+lifts a brick only where it lands on that brick's true top face (`nbv.grasp`): pick success is
+the share of aimed picks that lifted a brick. Every table is on the evaluation runs
+(`EVAL_RUNS`, never tuned on); the development runs (`DEV_RUNS`, on which the loop was tuned)
+follow for the main perceiver. Ours against each baseline is a paired difference over every
+scene of the three cases (`paired`).
 """
 
 from __future__ import annotations
@@ -18,10 +27,15 @@ import numpy as np  # noqa: E402
 
 from paper_figs._nbv_runs import (  # noqa: E402
     CASES,
+    MAIN_PERCEIVER,
     METHOD_NAMES,
+    PERCEIVER_NAMES,
+    PERCEIVERS,
     SETTINGS,
     benchmark_records,
     mean_std,
+    paired,
+    paired_text,
 )
 from paper_figs.registry import Row  # noqa: E402
 
@@ -46,11 +60,7 @@ THESIS = {  # case -> method -> (bricks %, map %)
 }
 
 
-def run(quick: bool, out: Path) -> list[Row]:
-    out.mkdir(parents=True, exist_ok=True)
-    res = benchmark_records(out, quick)
-    s = SETTINGS[quick]
-    rows = []
+def _figure(res, out: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
     width = 0.25
     for j, method in enumerate(METHOD_NAMES):
@@ -67,19 +77,40 @@ def run(quick: bool, out: Path) -> list[Row]:
     fig.tight_layout()
     fig.savefig(out / "table4_2.png", dpi=120)
     plt.close(fig)
+
+
+def pick_stats(r) -> tuple[int, int, float]:
+    """Aimed picks, successful ones, and the median aim offset (m) of the aimed picks."""
+    attempted = np.asarray(r["attempted"], bool)
+    lifted = np.asarray(r["picked"], bool) & attempted
+    offsets = np.asarray(r["pick_offset"])[attempted]
+    median = float(np.median(offsets)) if offsets.size else 0.0
+    return int(attempted.sum()), int(lifted.sum()), median
+
+
+def _rows(res, quick: bool, label: str, section: str) -> list[Row]:
+    s = SETTINGS[quick]
     kind = "quick: 6 green bricks" if quick else "20 mixed bricks (Fig. 4.4 stand-ins)"
+    rows = []
     for k in CASES:
         for method, name in METHOD_NAMES.items():
             r = res[k][method]
             runs = r["bricks_percent"].shape[1]
-            note = f"{runs} run(s) x {s['cycles']} cycles; {kind}"
+            note = f"{label}; {runs} run(s) x {s['cycles']} cycles; {kind}"
             collisions = int(np.asarray(r["collision"]).any(axis=0).sum())
-            falls = int(np.asarray(r["falls"]).sum())
+            falls = np.asarray(r["falls"]).sum(0)
+            aimed, lifted, offset = pick_stats(r)
+            phantoms = int(np.asarray(r["phantoms"])[-1].sum())
             thesis_b, thesis_m = THESIS[k][method]
-            extra = f"{note}; runs with a collision: {collisions}/{runs}, falls: {falls}"
+            extra = (
+                f"{note}; picks lifted {lifted}/{aimed} aimed (median aim offset "
+                f"{1000 * offset:.0f} mm); falls per run max {int(falls.max())} (total "
+                f"{int(falls.sum())}); runs with a collision: {collisions}/{runs}; phantom "
+                f"bricks believed at the end: {phantoms}"
+            )
             rows.append(
                 Row(
-                    f"4.2 case {k}",
+                    f"4.2 case {k}{section}",
                     f"{name}: bricks %",
                     thesis_b,
                     mean_std(r["bricks_percent"][-1]),
@@ -88,11 +119,37 @@ def run(quick: bool, out: Path) -> list[Row]:
             )
             rows.append(
                 Row(
-                    f"4.2 case {k}",
+                    f"4.2 case {k}{section}",
                     f"{name}: map %",
                     thesis_m,
                     mean_std(r["coverage_percent"][-1]),
                     note,
                 )
             )
+    ours = np.concatenate([res[k]["ours"]["bricks_percent"][-1] for k in CASES])
+    for baseline in ("frontier", "random"):
+        other = np.concatenate([res[k][baseline]["bricks_percent"][-1] for k in CASES])
+        rows.append(
+            Row(
+                f"4.2 paired{section}",
+                f"ours - {baseline}: bricks % (every scene of the three cases, {label})",
+                "ours above both baselines",
+                paired_text(paired(ours, other), " points"),
+                "same drops, starts, keys and budget for both arms",
+            )
+        )
+    return rows
+
+
+def run(quick: bool, out: Path) -> list[Row]:
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for perceiver in PERCEIVERS:
+        res = benchmark_records(out, quick, perceiver=perceiver)
+        if perceiver == MAIN_PERCEIVER:
+            _figure(res, out)
+        section = "" if perceiver == MAIN_PERCEIVER else f" ({perceiver})"
+        rows += _rows(res, quick, f"{PERCEIVER_NAMES[perceiver]}, evaluation runs", section)
+    dev = benchmark_records(out, quick, split="dev", perceiver=MAIN_PERCEIVER)
+    rows += _rows(dev, quick, f"{PERCEIVER_NAMES[MAIN_PERCEIVER]}, development runs", " (dev)")
     return rows

@@ -23,8 +23,6 @@ from pose import average_poses, detect_surfaces, icp, plane_model_cloud
 TITLE = "Table 5.3: execution time of System 1 and the ICP-integrated system (this CPU)"
 
 
-
-
 def run(quick: bool, out: Path) -> list[Row]:
     clouds, _, T_bc = scenario_frames(out, 1, quick)
     cfg = system1_config(T_bc)

@@ -81,13 +81,12 @@ BUDGETS_MBIT = (10, 25, 50, 100, 1000)  # operator link budgets, at 30 fps; 1000
 
 def load_frames(quick: bool):
     rgbd = data_dir() / "pointclouds"
-    tum = load_tum_frame(rgbd / "open3d_testdata" / "TUM_color.png",
-                         rgbd / "open3d_testdata" / "TUM_depth.png")
+    tum = load_tum_frame(
+        rgbd / "open3d_testdata" / "TUM_color.png", rgbd / "open3d_testdata" / "TUM_depth.png"
+    )
     frames = [rescale_depth(tum, 1000.0)._replace(name="TUM fr1")]
     frames += [load_organised_pcd(rgbd / "pcl_data" / "mOSD" / f"{n}.pcd") for n in SCANS[quick]]
     return frames
-
-
 
 
 def measure(frame, depth_codec, colour_codec, every, repeats):
@@ -96,8 +95,9 @@ def measure(frame, depth_codec, colour_codec, every, repeats):
     with_colour = not isinstance(colour_codec, NoColour)
 
     def encode():
-        message = encode_frame(camera, frame.depth, frame.colour, depth_codec=depth_codec,
-                               colour_codec=colour_codec)
+        message = encode_frame(
+            camera, frame.depth, frame.colour, depth_codec=depth_codec, colour_codec=colour_codec
+        )
         return message, pack_message(message)
 
     message, data = encode()
@@ -139,7 +139,8 @@ def _error_text(results):
     by_frame = "; ".join(
         f"{r['frame']}: {r['error'].mean_mm:.1f} mm mean, {r['error'].max_mm:.0f} max, "
         f"{100 * r['error'].share_over:.1f}% > 1 cm, {100 * r['error'].spurious_share:.1f}% "
-        f"spurious" for r in results
+        f"spurious"
+        for r in results
     )
     return by_frame
 
@@ -162,13 +163,30 @@ def rate_distortion(frames, quick, out):
         for ax in (ax_share, ax_mean):
             for r in results:
                 ax.axvline(r["depth_bytes"] / 1e3, color="grey", lw=0.6, ls=":")
-            ax.text(results[0]["depth_bytes"] / 1e3, 0.03, f" {label} (exact)", rotation=90,
-                    fontsize=7, color="grey", transform=ax.get_xaxis_transform())
-    ax_share.set(xscale="log", yscale="log", ylim=(floor, 150), xlabel="depth kB per frame",
-                 ylabel="% of points off by > 1 cm",
-                 title="split-plane JPEG, q5..q100 (lossless codecs dotted)")
-    ax_mean.set(xscale="log", yscale="log", xlabel="depth kB per frame",
-                ylabel="mean point error (mm)", title="mean error of the decoded depth")
+            ax.text(
+                results[0]["depth_bytes"] / 1e3,
+                0.03,
+                f" {label} (exact)",
+                rotation=90,
+                fontsize=7,
+                color="grey",
+                transform=ax.get_xaxis_transform(),
+            )
+    ax_share.set(
+        xscale="log",
+        yscale="log",
+        ylim=(floor, 150),
+        xlabel="depth kB per frame",
+        ylabel="% of points off by > 1 cm",
+        title="split-plane JPEG, q5..q100 (lossless codecs dotted)",
+    )
+    ax_mean.set(
+        xscale="log",
+        yscale="log",
+        xlabel="depth kB per frame",
+        ylabel="mean point error (mm)",
+        title="mean error of the decoded depth",
+    )
     for ax in (ax_share, ax_mean):
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax_share.legend(fontsize=7)
@@ -182,8 +200,10 @@ def error_maps(frame, results_by_quality, out):
     fig, axes = plt.subplots(1, len(results_by_quality) + 1,
                              figsize=(3.6 * (1 + len(results_by_quality)), 2.6),
                              layout="constrained")  # fmt: skip
-    axes[0].imshow(np.where(frame.depth > 0, frame.depth, np.nan) / 1e3,
-                   cmap=plt.get_cmap("viridis").with_extremes(bad="0.75"))
+    axes[0].imshow(
+        np.where(frame.depth > 0, frame.depth, np.nan) / 1e3,
+        cmap=plt.get_cmap("viridis").with_extremes(bad="0.75"),
+    )
     axes[0].set_title(f"{frame.name}: sent depth (m)")
     for ax, (q, r) in zip(axes[1:], results_by_quality.items(), strict=True):
         diff = np.abs(r["decoded"].astype(float) - frame.depth)
@@ -198,8 +218,13 @@ def error_maps(frame, results_by_quality, out):
     plt.close(fig)
 
 
-SYSTEM2_CODECS = (("sent", None), ("rvl", Rvl()), ("q100", SplitJpeg(100)), ("q80", SplitJpeg(80)),
-                  ("q5", SplitJpeg(5)))
+SYSTEM2_CODECS = (
+    ("sent", None),
+    ("rvl", Rvl()),
+    ("q100", SplitJpeg(100)),
+    ("q80", SplitJpeg(80)),
+    ("q5", SplitJpeg(5)),
+)
 
 
 def system2_on_decoded(frames, out):
@@ -220,13 +245,17 @@ def system2_on_decoded(frames, out):
                              squeeze=False, layout="constrained")  # fmt: skip
     for row, frame in enumerate(scans):
         sent_cloud = reconstruct(frame.camera, frame.depth, None)
-        gt = boxes_from_labels(np.asarray(sent_cloud.points), frame.labels,
-                               np.asarray(sent_cloud.valid))
+        gt = boxes_from_labels(
+            np.asarray(sent_cloud.points), frame.labels, np.asarray(sent_cloud.valid)
+        )
         gt_centres = gt.corners.mean(axis=1)
         K = np.asarray(frame.camera.K_depth)
         for col, (label, codec) in enumerate(SYSTEM2_CODECS):
-            depth = frame.depth if codec is None else codec.decode(codec.encode(frame.depth),
-                                                                   frame.depth.shape)
+            depth = (
+                frame.depth
+                if codec is None
+                else codec.decode(codec.encode(frame.depth), frame.depth.shape)
+            )
             cloud = reconstruct(frame.camera, depth, None).flatten()
             found = system2(jax.random.key(0), make_cloud(cloud.points, None, cloud.valid))
             valid = np.asarray(found.valid)
@@ -235,18 +264,20 @@ def system2_on_decoded(frames, out):
             gap = np.linalg.norm(centres[:, None] - gt_centres[None], axis=-1)
             nearest = gap.min(axis=0) if len(centres) else np.full(len(gt_centres), np.inf)
             phantom = int((gap.min(axis=1) > 0.05).sum()) if len(gt_centres) else len(centres)
-            results[(frame.name, label)] = {"found": len(centres), "gt": gt.count,
-                                            "centre_mm": 1e3 * nearest, "phantom": phantom}
+            results[(frame.name, label)] = {
+                "found": len(centres),
+                "gt": gt.count,
+                "centre_mm": 1e3 * nearest,
+                "phantom": phantom,
+            }
             ax = axes[row, col]
-            ax.imshow(np.where(depth > 0, depth, np.nan) / 1e3, cmap="viridis", vmin=0.4,
-                      vmax=1.4)
+            ax.imshow(np.where(depth > 0, depth, np.nan) / 1e3, cmap="viridis", vmin=0.4, vmax=1.4)
             for box in corners:
                 uv = box[:, :2] / box[:, 2:3] * K[[0, 1], [0, 1]] + K[:2, 2]
                 for a, b in BOX_EDGES_FOR_PLOTS:
                     ax.plot(*uv[[a, b]].T, color="red", lw=0.8)
             ax.set(xlim=(0, depth.shape[1]), ylim=(depth.shape[0], 0))
-            ax.set_title(f"{frame.name}, {label}: {len(centres)} boxes ({gt.count} GT)",
-                         fontsize=8)
+            ax.set_title(f"{frame.name}, {label}: {len(centres)} boxes ({gt.count} GT)", fontsize=8)
             ax.axis("off")
     fig.savefig(out / "table6_2_system2.png", dpi=110)
     plt.close(fig)
@@ -273,8 +304,15 @@ def recommend(sweep, lossless, fps=30):
         if qs:
             q = max(qs)
             share = 100 * _err(sweep[q], "share_over")
-            lines.append((budget, f"jpeg-split q{q} ({share:.1f}% > 1 cm), {slower}",
-                          _mean(sweep[q], "depth_bytes"), share, "lossy"))
+            lines.append(
+                (
+                    budget,
+                    f"jpeg-split q{q} ({share:.1f}% > 1 cm), {slower}",
+                    _mean(sweep[q], "depth_bytes"),
+                    share,
+                    "lossy",
+                )
+            )
         else:
             lines.append((budget, "none fits", float("nan"), float("nan"), "-"))
     return lines
@@ -307,16 +345,19 @@ def run(quick: bool, out: Path) -> list[Row]:
     advice = recommend(sweep, lossless)
     detections = system2_on_decoded(frames, out)
 
-    rows, md = [], [
-        "# Table 6.2 measured (split-plane JPEG depth, JPEG colour)",
-        "",
-        f"Frames: {', '.join(f.name for f in frames)} (640x480, depth in mm). Times: median of "
-        f"{repeats} on this CPU. Error: decoded against sent depth on the setting's points.",
-        "",
-        "| setting | frame | kB/frame (depth + colour) | Mbit/s | enc ms | dec ms | recon ms | "
-        "mean mm | p95 mm | max mm | > 1 cm | spurious | lost | PSNR dB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    rows, md = (
+        [],
+        [
+            "# Table 6.2 measured (split-plane JPEG depth, JPEG colour)",
+            "",
+            f"Frames: {', '.join(f.name for f in frames)} (640x480, depth in mm). Times: median of "
+            f"{repeats} on this CPU. Error: decoded against sent depth on the setting's points.",
+            "",
+            "| setting | frame | kB/frame (depth + colour) | Mbit/s | enc ms | dec ms | recon ms | "
+            "mean mm | p95 mm | max mm | > 1 cm | spurious | lost | PSNR dB |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ],
+    )
     for setting, description, fps, quality, share in SETTINGS:
         results = per_setting[setting]
         kb = _mean(results, "bytes") / 1e3
@@ -333,8 +374,11 @@ def run(quick: bool, out: Path) -> list[Row]:
                 f"{100 * e.spurious_share:.2f}% | {100 * e.lost_share:.2f}% | {r['psnr']:.1f} |"
             )
         loop = loops.get(setting)
-        loop_text = (f"; loopback {loop['fps']:.1f}/{fps} fps, latency "
-                     f"{loop['latency_ms']['median']:.0f} ms" if loop else "")
+        loop_text = (
+            f"; loopback {loop['fps']:.1f}/{fps} fps, latency {loop['latency_ms']['median']:.0f} ms"
+            if loop
+            else ""
+        )
         rows.append(Row(
             "Table 6.2", name,
             f"{description}, {fps} fps, quality {quality}, {share:.0%}; no size, bandwidth or "
@@ -349,10 +393,12 @@ def run(quick: bool, out: Path) -> list[Row]:
            "exact |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     for label, results in lossless_cpc.items():
         for r in results:
-            md.append(f"| {label} | {r['frame']} | {r['bytes'] / 1e3:.1f} "
-                      f"({r['depth_bytes'] / 1e3:.1f} + {r['colour_bytes'] / 1e3:.1f}) | "
-                      f"{r['bytes'] * 8 * 30 / 1e6:.1f} | {r['encode_ms']:.2f} | "
-                      f"{r['decode_ms']:.2f} | {r['error'].exact} |")
+            md.append(
+                f"| {label} | {r['frame']} | {r['bytes'] / 1e3:.1f} "
+                f"({r['depth_bytes'] / 1e3:.1f} + {r['colour_bytes'] / 1e3:.1f}) | "
+                f"{r['bytes'] * 8 * 30 / 1e6:.1f} | {r['encode_ms']:.2f} | "
+                f"{r['decode_ms']:.2f} | {r['error'].exact} |"
+            )
         rows.append(Row(
             "Table 6.2", f"lossless depth: {label} (+ q100 colour)", "not used in the thesis",
             f"{_mean(results, 'bytes') / 1e3:.0f} kB/frame, "
@@ -360,12 +406,19 @@ def run(quick: bool, out: Path) -> list[Row]:
             f"{_mean(results, 'encode_ms'):.1f} / dec {_mean(results, 'decode_ms'):.1f} ms",
             f"exact on every frame: {all(r['error'].exact for r in results)}",
         ))  # fmt: skip
-    md += ["", "## Depth only: split-plane JPEG quality sweep against the lossless codecs", "",
-           "| codec | mean depth kB | mean mm | > 1 cm | spurious |", "|---|---|---|---|---|"]
+    md += [
+        "",
+        "## Depth only: split-plane JPEG quality sweep against the lossless codecs",
+        "",
+        "| codec | mean depth kB | mean mm | > 1 cm | spurious |",
+        "|---|---|---|---|---|",
+    ]
     for q, results in sweep.items():
-        md.append(f"| jpeg-split q{q} | {_mean(results, 'depth_bytes') / 1e3:.1f} | "
-                  f"{_err(results, 'mean_mm'):.2f} | {100 * _err(results, 'share_over'):.2f}% | "
-                  f"{100 * np.mean([r['error'].spurious_share for r in results]):.2f}% |")
+        md.append(
+            f"| jpeg-split q{q} | {_mean(results, 'depth_bytes') / 1e3:.1f} | "
+            f"{_err(results, 'mean_mm'):.2f} | {100 * _err(results, 'share_over'):.2f}% | "
+            f"{100 * np.mean([r['error'].spurious_share for r in results]):.2f}% |"
+        )
     for label, results in lossless.items():
         md.append(f"| {label} | {_mean(results, 'depth_bytes') / 1e3:.1f} | 0 | 0% | 0% |")
 
@@ -399,8 +452,10 @@ def run(quick: bool, out: Path) -> list[Row]:
                "| scan | depth | boxes found | ground-truth boxes | centre error mm | phantom |",
                "|---|---|---|---|---|---|"]  # fmt: skip
         for (name, label), d in detections.items():
-            md.append(f"| {name} | {label} | {d['found']} | {d['gt']} | "
-                      f"{', '.join(f'{x:.0f}' for x in d['centre_mm'])} | {d['phantom']} |")
+            md.append(
+                f"| {name} | {label} | {d['found']} | {d['gt']} | "
+                f"{', '.join(f'{x:.0f}' for x in d['centre_mm'])} | {d['phantom']} |"
+            )
         for label, _ in SYSTEM2_CODECS:
             ds = [d for (_, lab), d in detections.items() if lab == label]
             worst = max(float(np.max(d["centre_mm"])) for d in ds)
