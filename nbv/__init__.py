@@ -16,9 +16,12 @@
 - maps: the dynamic GPIS map (`GPISMapSpec`, `create_gpis_map`, `update_gpis_map`,
   `gpis_map_view`, `forget_box`: a picked object's points out of the map) and the OctoMap
   baseline (`OctoMapMapper`, `FRONTIER_ONLY`);
-- the loop: `EpisodeSpec`, `Stages`, `run_episodes` (methods ``"ours"``, ``"frontier"``,
-  ``"random"``), `CycleRecord`, `EpisodeResult`; `thesis_loop` (a spec without the three loop
-  options the thesis did not have: uncovered picks, detours, closer rings);
+- the loop: `EpisodeSpec`, `Stages`, `cycle` (one cycle over a `LoopCarry`), `run_episodes`
+  (methods ``"ours"``, ``"frontier"``, ``"random"``, or a mapper and a planner:
+  `GPISMapper`, `OctoMapHostMapper` (`AbstractPureMapper`, `AbstractHostMapper`);
+  `UtilityPlanner`, `FrontierPlanner`, `RandomPlanner` (`AbstractPlanner`)), `CycleRecord`,
+  `EpisodeResult`; `thesis_loop` (a spec without the three loop options the thesis did not
+  have: uncovered picks, detours, closer rings); picks on the believed pose: `GraspSpec`;
 - learned weights: `Decision`, `surrogate`, `fit` (`TRAINABLE`: the weights it fits by default
   in `paper_figs`);
 - perception: perceivers (`AbstractPerceiver`; `System1Perceiver`: Chapter 5's System 1 on the
@@ -42,7 +45,9 @@ from nbv.episode import (
     CycleRecord,
     EpisodeResult,
     EpisodeSpec,
+    LoopCarry,
     Stages,
+    cycle,
     run_episodes,
     thesis_loop,
 )
@@ -53,9 +58,11 @@ from nbv.gpis_adapter import (
     gpis_map_view,
     update_gpis_map,
 )
+from nbv.grasp import GraspSpec
 from nbv.grid import GroundGrid, bilinear, cell_centres
 from nbv.laser import LaserSpec, laser_scan, update_obstacles
 from nbv.learn import TRAINABLE, Decision, FitResult, fit, surrogate
+from nbv.mappers import AbstractHostMapper, AbstractPureMapper, GPISMapper, OctoMapHostMapper
 from nbv.mapview import MapView
 from nbv.metrics import (
     EpisodeMetrics,
@@ -71,6 +78,7 @@ from nbv.perceivers import (
     System1Perceiver,
     TagPerceiver,
 )
+from nbv.planning import AbstractPlanner, FrontierPlanner, RandomPlanner, UtilityPlanner
 from nbv.robot import RobotSpec, arm_base, camera_pose, intrinsics
 from nbv.select import BrickChoice, Selection, choose_brick, select_nbv, select_random
 from nbv.tracks import Tracks, TrackSpec, remove_track, update_tracks
@@ -97,6 +105,17 @@ from nbv.utility import (
 )
 
 __all__ = [
+    "AbstractHostMapper",
+    "AbstractPlanner",
+    "AbstractPureMapper",
+    "FrontierPlanner",
+    "GPISMapper",
+    "GraspSpec",
+    "LoopCarry",
+    "OctoMapHostMapper",
+    "RandomPlanner",
+    "UtilityPlanner",
+    "cycle",
     "AbstractPerceiver",
     "BrickDetections",
     "SensorWorld",

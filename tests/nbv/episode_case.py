@@ -33,6 +33,9 @@ RECORD_FIELDS = (
     "coverage_percent",
     "current_coverage_percent",
     "healthy",
+    "attempted",
+    "pick_offset",
+    "phantoms",
 )
 
 

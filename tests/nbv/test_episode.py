@@ -21,6 +21,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from episode_case import SCENES, build_case, records_to_numpy  # noqa: E402
 
 HERE = Path(__file__).parent
+# The keys a batch of all four scenes splits from the default key: each scene alone gets its
+# own, so that its sensor noise (the tag perceiver's pose noise) is that of the batch.
+KEYS = jax.random.split(jax.random.PRNGKey(0), SCENES)
 
 
 def test_the_loop_options_are_on_by_default_and_thesis_loop_switches_them_off():
@@ -47,6 +50,7 @@ def ours(case):
                 stages,
                 jax.tree.map(lambda a, i=i: a[i : i + 1], sims),
                 start[i : i + 1],
+                key=KEYS[i : i + 1],
                 method="ours",
             ).records
         )
@@ -57,7 +61,9 @@ def ours(case):
 
 def test_episode_is_deterministic_and_picks_the_flat_pile(case, ours):
     stages, sims, start = case
-    again = run_episodes(stages, jax.tree.map(lambda a: a[:1], sims), start[:1], method="ours")
+    again = run_episodes(
+        stages, jax.tree.map(lambda a: a[:1], sims), start[:1], method="ours", key=KEYS[:1]
+    )
     second = records_to_numpy(again.records)
     for name in second:
         np.testing.assert_array_equal(ours[name][:, :1], second[name], err_msg=name)
@@ -72,6 +78,32 @@ def test_episode_is_deterministic_and_picks_the_flat_pile(case, ours):
     assert r["picked"].all() and np.all(r["falls"] == 0)
     assert np.all(r["bricks_percent"][-1] == 100.0)
     assert sorted(r["brick"][:, 0].tolist()) == [0, 1]
+
+
+def test_the_scanned_episode_is_the_stages_loop(case, ours):
+    """`scan=True` (the cycle vmapped and scanned as one program) gives the loop's records."""
+    stages, sims, start = case
+    one = jax.tree.map(lambda a: a[:1], sims)
+    result = run_episodes(
+        stages, one, start[:1], method="ours", scan=True, record=True, key=KEYS[:1]
+    )
+    scanned = records_to_numpy(result.records)
+    for name, value in scanned.items():
+        expected = ours[name][:, :1]
+        if value.dtype.kind == "f":
+            np.testing.assert_allclose(value, expected, atol=1e-9, err_msg=name)
+        else:
+            np.testing.assert_array_equal(value, expected, err_msg=name)
+    assert result.decisions.current.shape == (2, 1, 3)
+    # The maps agree but in a few cells of the top surface (one program fuses differently:
+    # 3 of 1024 cells in this test), which the records above did not feel.
+    loop = run_episodes(stages, one, start[:1], method="ours", record=True, key=KEYS[:1])
+    same = np.isclose(
+        np.asarray(result.decisions.view.height), np.asarray(loop.decisions.view.height)
+    )
+    assert same.mean() > 0.99
+    with pytest.raises(ValueError, match="pure mapper"):
+        run_episodes(stages, one, start[:1], method="frontier", scan=True)
 
 
 def test_baselines_run_on_the_same_stages(case, ours):

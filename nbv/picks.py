@@ -1,0 +1,127 @@
+"""Picks: the magnet aimed at the believed brick, the pile re-settled, the falls counted.
+
+`pick_brick` chooses the highest believed brick in reach (`nbv.select.choose_brick`), aims the
+magnet at its believed top face and lifts the true brick it meets there when that lands within
+`EpisodeSpec.grasp`'s tolerances (`nbv.grasp`); the physics re-settles the pile
+(`scenes.picking.pick`) and counts the bricks that fell.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from nbv import status
+from nbv.agent import AgentState, EpisodeSpec, scan_obstacles, true_height
+from nbv.grasp import Grasp, grasp
+from nbv.select import choose_brick
+from nbv.sensing import sensor_world
+from nbv.tracks import remove_track, tracks_belief
+from nbv.utility import BrickBelief, brick_reachable
+from scenes.model import SceneModel
+from scenes.picking import pick
+
+__all__ = ["ObjectBox", "PickOutcome", "pick_brick"]
+
+
+class ObjectBox(NamedTuple):
+    """An object's box in the world: `centre` `float[3]`, world-from-object `rotation`
+    `float[3, 3]`, full `extents` `float[3]` (metres)."""
+
+    centre: Float[Array, "3"]
+    rotation: Float[Array, "3 3"]
+    extents: Float[Array, "3"]
+
+
+class PickOutcome(NamedTuple):
+    """`pick_brick`'s result: the new `state`; `success`; the true `brick` lifted (-1 none);
+    the pick `status`; `falls`; `ok` (the physics stayed healthy); the `box` that leaves the
+    map; the `grasp` against the truth; `attempted` (a believed brick was aimed at)."""
+
+    state: AgentState
+    success: Bool[Array, ""]
+    brick: Int[Array, ""]
+    status: Int[Array, ""]
+    falls: Int[Array, ""]
+    ok: Bool[Array, ""]
+    box: ObjectBox  # the lifted brick as believed, where it was grasped (unless `success`)
+    grasp: Grasp
+    attempted: Bool[Array, ""]
+
+
+def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickOutcome:
+    """Pick the highest believed reachable brick (`choose_brick`) on its believed pose, re-settle
+    the pile and count the falls.
+
+    The magnet aims at the believed top-face centre and lifts the true brick it meets there
+    when it lands within `spec.grasp`'s tolerances (`nbv.grasp.grasp`); otherwise the pick
+    fails and the scene is unchanged. Either way the believed brick leaves the belief (a failed
+    one is seen again if it is there) and a failure is recorded where the base stands.
+    """
+    robot = spec.robot
+    sim = state.sim
+    belief = state.belief
+    choice = choose_brick(state.pose, belief, robot)
+    b = jnp.maximum(choice.index, 0)
+    world = sensor_world(model, sim)
+    reach = brick_reachable(state.pose, BrickBelief(world.position, world.present), robot)
+    g = grasp(
+        belief.position[b],
+        belief.rotation[b],
+        belief.extents[b],
+        world.position,
+        world.rotation,
+        world.extents,
+        world.present,
+        reach,
+        choice.valid,
+        spec.grasp,
+    )
+    success = g.success
+    index = jnp.where(success, g.brick, -1)
+    result = pick(model, sim, index, steps=spec.pick_steps, threshold=spec.fall_threshold)
+    falls = jnp.where(success, result.falls, 0)
+    n = model.n_objects
+    if state.tracks is None:
+        attempted = choice.valid & (jnp.arange(belief.valid.shape[0]) == b)
+        belief = eqx.tree_at(lambda b_: b_.valid, belief, belief.valid & ~attempted)
+        # the oracle's slots are the bricks: the lifted one leaves too
+        belief = eqx.tree_at(lambda b_: b_.valid, belief, belief.valid & ~(jnp.arange(n) == index))
+        tracks = None
+    else:
+        tracks = remove_track(state.tracks, jnp.where(choice.valid, b, -1))
+        belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
+    picked = state.picked | (jnp.arange(n) == index)
+    failures = state.failures.add(state.pose[:2], ~success)
+    # The pile changed: the laser scans it again from where the base stands.
+    obstacles = scan_obstacles(
+        state.obstacles, true_height(model, result.state, spec.grid), state.pose, spec
+    )
+    new = AgentState(
+        result.state,
+        state.pose,
+        belief,
+        failures,
+        picked,
+        state.initial,
+        obstacles,
+        state.visited,
+        tracks,
+    )
+    code = jnp.where(choice.valid & ~success, status.NO_REACHABLE_BRICK, choice.status)
+    # what leaves the map with the lifted brick: its box as the robot believed it
+    box = ObjectBox(state.belief.position[b], state.belief.rotation[b], state.belief.extents[b])
+    return PickOutcome(
+        new,
+        success,
+        index.astype(jnp.int32),
+        code.astype(jnp.int32),
+        falls.astype(jnp.int32),
+        result.ok,
+        box,
+        g,
+        choice.valid,
+    )
