@@ -13,7 +13,9 @@
    re-settling, observe, GPIS update, map view, metrics), for ours and, as the peer, for the
    OctoMap frontier baseline (per-scene pyoctomap on the host), both with the loop's default
    options (uncovered picks, detours, closer rings); `--thesis-loop` also times ours' cycle
-   without them (`nbv.episode.thesis_loop`).
+   without them (`nbv.episode.thesis_loop`). The perceiver is the loop's default (the tag
+   model, 480 x 640 perception frames) unless `--perceiver` names another (System 1 on the
+   green class; the object-id oracle).
 
 Times are medians of `--repeats` runs after a warm-up, with `block_until_ready`.
 
@@ -47,6 +49,12 @@ def parse_args(argv=None):
         action="store_true",
         help="also time ours' cycle with the thesis' loop (no uncovered picks, detours or "
         "closer rings)",
+    )
+    parser.add_argument(
+        "--perceiver",
+        choices=["tag", "system1", "oracle"],
+        default="tag",
+        help="the loop's perceiver (default the loop's own, the tag model)",
     )
     parser.add_argument("--float64", action="store_true")
     parser.add_argument("--json", type=Path, default=None)
@@ -160,6 +168,7 @@ def bench_cycle(args):
     from nbv.candidates import CandidateSpec
     from nbv.episode import EpisodeSpec, Stages
     from nbv.grid import GroundGrid
+    from nbv.perceivers import THESIS_CLASSES, System1Perceiver, TagPerceiver
     from scenes.bricks import GREEN
     from scenes.physics import init_state, settle
     from scenes.piles import build_piles, drop_qpos
@@ -178,6 +187,10 @@ def bench_cycle(args):
         candidates=CandidateSpec(num_segments=50, ray_samples=48, max_radius=2.0),
         cycles=1,
         pick_steps=300,
+        perceiver={
+            "tag": TagPerceiver(),
+            "system1": System1Perceiver(classes=THESIS_CLASSES[:1]),
+        }.get(args.perceiver),
     )
     stages = Stages(model, spec)
     rows = []

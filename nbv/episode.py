@@ -110,7 +110,7 @@ from nbv.mappers import (
     OctoMapHostMapper,
 )
 from nbv.mapview import MapView
-from nbv.metrics import bricks_picked_percent, surface_covered
+from nbv.metrics import bricks_picked_percent, observed_cells, surface_covered
 from nbv.motion import drive
 from nbv.picks import ObjectBox, PickOutcome, pick_brick
 from nbv.planning import (
@@ -185,13 +185,23 @@ def decision(
 
 
 def measure(
-    state: AgentState, view: MapView, truth: Float[Array, "H W"], spec: EpisodeSpec
+    state: AgentState,
+    view: MapView,
+    truth: Float[Array, "H W"],
+    spec: EpisodeSpec,
+    observed: Bool[Array, "H W"] | None = None,
 ) -> tuple[Float[Array, ""], Bool[Array, "H W"], Bool[Array, "H W"]]:
     """Bricks picked (% of the initial pile), and the true pile's top-surface cells with those
-    of them the map holds within tolerance (`metrics.surface_covered`)."""
+    of them the map holds within tolerance (`metrics.surface_covered`): observed by the frames
+    fused so far (`observed`, `metrics.observed_cells`; every method's one definition), or,
+    without it, known by the map's own variance."""
     bricks = bricks_picked_percent(state.picked, state.initial)
     covered, pile = surface_covered(
-        view, truth, level=spec.candidates.level, tolerance=spec.coverage_tolerance
+        view,
+        truth,
+        level=spec.candidates.level,
+        tolerance=spec.coverage_tolerance,
+        observed=observed,
     )
     return bricks, covered, pile
 
@@ -227,7 +237,8 @@ class LoopCarry(eqx.Module):
 
     **Fields:** `state` (`AgentState`); `maps` (a pure mapper's maps; None with a host mapper,
     whose maps its operations hold); `view` (the map's `MapView` after the last look);
-    `covered_ever`, `pile_ever` (`accumulate_coverage`'s cells so far); `sensor_key`,
+    `covered_ever`, `pile_ever` (`accumulate_coverage`'s cells so far); `observed` (the ground
+    cells the map frames have shown so far, `metrics.observed_cells`); `sensor_key`,
     `choice_key` (the streams of the sensor noise and of the planner's random choices).
     """
 
@@ -236,6 +247,7 @@ class LoopCarry(eqx.Module):
     view: MapView
     covered_ever: Bool[Array, "H W"]
     pile_ever: Bool[Array, "H W"]
+    observed: Bool[Array, "H W"]
     sensor_key: Array
     choice_key: Array
 
@@ -252,6 +264,7 @@ class _Ops(NamedTuple):
     decision: Callable
     drive: Callable
     observe: Callable
+    cells: Callable  # (observed, frames) -> observed
     see: Callable
     pick: Callable
     update_map: Callable
@@ -262,23 +275,26 @@ class _Ops(NamedTuple):
     phantoms: Callable
 
 
-def _look(ops: _Ops, state, maps, sensor_key):
-    """Observe, fuse the frame into the map, and see bricks (the perceiver's frame)."""
+def _look(ops: _Ops, state, maps, observed, sensor_key):
+    """Observe, fuse the frame into the map, note the cells it showed, and see bricks (the
+    perceiver's frame)."""
     sensor_key, frame_key = ops.split(sensor_key)
     frame_key = ops.place(frame_key)
     frames = ops.observe(state.sim, state.pose, frame_key)
     maps = ops.update_map(maps, frames)
+    observed = ops.cells(observed, frames)
     state = ops.see(state, frames, ops.fold(frame_key))
-    return state, maps, sensor_key
+    return state, maps, observed, sensor_key
 
 
-def _begin(ops: _Ops, state, maps, sensor_key, choice_key):
-    """The first look, before the first cycle: the carry and the initial coverage (%)."""
-    state, maps, sensor_key = _look(ops, state, maps, sensor_key)
+def _begin(ops: _Ops, state, maps, observed, sensor_key, choice_key):
+    """The first look, before the first cycle (`observed`: no cell yet): the carry and the
+    initial coverage (%)."""
+    state, maps, observed, sensor_key = _look(ops, state, maps, observed, sensor_key)
     view = ops.map_view(maps)
-    _, covered, pile = ops.measure(state, view, ops.true_height(state.sim))
+    _, covered, pile = ops.measure(state, view, ops.true_height(state.sim), observed)
     covered_ever, pile_ever, initial, _ = ops.accumulate(covered, pile, covered, pile)
-    carry = LoopCarry(state, maps, view, covered_ever, pile_ever, sensor_key, choice_key)
+    carry = LoopCarry(state, maps, view, covered_ever, pile_ever, observed, sensor_key, choice_key)
     return carry, initial
 
 
@@ -298,13 +314,13 @@ def cycle(ops: _Ops, carry: LoopCarry, weights: UtilityWeights, record: bool = F
     selection, cands, util = ops.plan(carry.view, state, weights, ops.place(plan_key))
     decided = ops.decision(carry.view, cands, state, truth) if record else None
     state, collided = ops.drive(state, selection, cands, truth)
-    state, maps, sensor_key = _look(ops, state, maps, carry.sensor_key)
+    state, maps, observed, sensor_key = _look(ops, state, maps, carry.observed, carry.sensor_key)
     outcome = ops.pick(state)
     state = outcome.state
     maps = ops.forget(maps, outcome.box, outcome.success)
-    state, maps, sensor_key = _look(ops, state, maps, sensor_key)
+    state, maps, observed, sensor_key = _look(ops, state, maps, observed, sensor_key)
     view = ops.map_view(maps)
-    bricks, covered, pile = ops.measure(state, view, ops.true_height(state.sim))
+    bricks, covered, pile = ops.measure(state, view, ops.true_height(state.sim), observed)
     covered_ever, pile_ever, coverage, current = ops.accumulate(
         carry.covered_ever, carry.pile_ever, covered, pile
     )
@@ -325,7 +341,7 @@ def cycle(ops: _Ops, carry: LoopCarry, weights: UtilityWeights, record: bool = F
         pick_offset=outcome.grasp.offset,
         phantoms=ops.phantoms(state),
     )
-    nxt = LoopCarry(state, maps, view, covered_ever, pile_ever, sensor_key, choice_key)
+    nxt = LoopCarry(state, maps, view, covered_ever, pile_ever, observed, sensor_key, choice_key)
     return nxt, rec, (decided, cands, util)
 
 
@@ -349,12 +365,13 @@ def _single_ops(model: SceneModel, spec: EpisodeSpec, mapper, planner) -> _Ops:
         decision=lambda v, c, st, t: decision(m, v, c, st, t, s),
         drive=lambda st, sel, c, t: drive(st, sel, c, t, s),
         observe=lambda sim, pose, k: observe(m, sim, pose, k, s),
+        cells=lambda o, f: o | observed_cells(s.grid, f.depth, f.K, f.T_world_cam),
         see=lambda st, f, k: see(m, st, f, k, s),
         pick=lambda st: pick_brick(m, st, s),
         update_map=lambda mp, f: mapper.update(mp, f, s),
         forget=forget,
         map_view=lambda mp: mapper.view(mp, s),
-        measure=lambda st, v, t: measure(st, v, t, s),
+        measure=lambda st, v, t, o=None: measure(st, v, t, s, o),
         accumulate=accumulate_coverage,
         phantoms=lambda st: phantoms(m, st, s),
     )
@@ -398,6 +415,7 @@ class Stages:
         batched = {
             "true_height": jax.vmap(single.true_height),
             "observe": jax.vmap(single.observe),
+            "cells": jax.vmap(single.cells),
             "see": jax.vmap(single.see),
             "phantoms": jax.vmap(single.phantoms),
             "plan": jax.vmap(lambda v, st, w: plan(v, st, w, s)),
@@ -507,6 +525,7 @@ def _stage_ops(stages: Stages, planner, host, host_maps, sharding) -> _Ops:
         decision=stages.decision,
         drive=stages.drive,
         observe=stages.observe,
+        cells=stages.cells,
         see=stages.see,
         pick=stages.pick,
         update_map=update_map,
@@ -616,7 +635,8 @@ def run_episodes(
         _place(_empty_maps(spec, count, dtype, stages.mapper), sharding) if host is None else None
     )
     ops = _stage_ops(stages, planner, host, host_maps, sharding)
-    carry, initial_coverage = _begin(ops, state, maps, sensor_key, choice_key)
+    observed = _place(jnp.zeros(state.obstacles.shape, bool), sharding)
+    carry, initial_coverage = _begin(ops, state, maps, observed, sensor_key, choice_key)
     records, decisions = [], []
     cands = util = None
     steps = range(budget)
@@ -642,10 +662,11 @@ def _scanned_episode(stages: Stages, planner: AbstractPlanner, budget: int, reco
         return stages._scans[name]
     ops = _single_ops(stages.model, stages.spec, stages.mapper, planner)
     one_cycle = jax.vmap(lambda c, w: cycle(ops, c, w, record))
-    begin = jax.vmap(lambda st, mp, sk, ck: _begin(ops, st, mp, sk, ck))
+    begin = jax.vmap(lambda st, mp, ob, sk, ck: _begin(ops, st, mp, ob, sk, ck))
 
     def episode(state, maps, sensor_key, choice_key, weights):
-        carry, initial = begin(state, maps, sensor_key, choice_key)
+        observed = jnp.zeros(state.obstacles.shape, bool)
+        carry, initial = begin(state, maps, observed, sensor_key, choice_key)
         if budget == 0:
             return carry, initial, (None, None, None, None)
 

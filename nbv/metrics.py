@@ -2,10 +2,13 @@
 
 - **bricks picked**: the share (%) of the pile's bricks picked during the episode;
 - **map coverage**: the share (%) of the true pile's top surface that the map holds within a
-  tolerance: a ground cell of the true pile (true height above `level`) is covered when the map
-  knows it (normalised variance below `known_variance`) and the map's height there is within
-  `tolerance` of the true height. The same definition serves the GPIS map and the OctoMap
-  baselines, both read through a `MapView`;
+  tolerance: a ground cell of the true pile (true height above `level`) is covered when the
+  camera has observed it (a depth return of a fused frame fell in the cell, `observed_cells`)
+  and the map's top surface there is within `tolerance` of the true height. This is one
+  definition for every map: it reads the map only through its `MapView` height, and what was
+  observed from the frames both maps fuse, not from either map's own notion of known (the GPIS
+  variance, an OctoMap's share of hit voxel columns). Without `observed` (a map on its own),
+  `surface_covered` falls back to the view's normalised variance below `known_variance`;
 - **falls**: bricks that moved more than a threshold when another one was picked (the pile
   re-settles after each pick; `scenes` counts them);
 - **collisions**: base poses whose disc overlaps the true pile footprint (the obstacle zone).
@@ -18,8 +21,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from nbv.grid import GroundGrid, nearest
+from nbv.grid import GroundGrid, cell_index, nearest
 from nbv.mapview import MapView
+from nbv.robot import depth_to_world
 
 __all__ = [
     "EpisodeMetrics",
@@ -28,6 +32,7 @@ __all__ = [
     "bricks_picked_percent",
     "coverage_percent",
     "displaced",
+    "observed_cells",
     "surface_covered",
 ]
 
@@ -62,15 +67,38 @@ def surface_covered(
     level: float = 0.03,
     tolerance: float = 0.05,
     known_variance: float = 0.5,
+    observed: Bool[Array, "H W"] | None = None,
 ) -> tuple[Bool[Array, "H W"], Bool[Array, "H W"]]:
     """``(covered, pile)``: the true pile's cells, and those the map holds within tolerance.
 
-    `true_height` is on `view.grid`.
+    `true_height` is on `view.grid`. A pile cell is covered when the map's height there is
+    within `tolerance` of the truth and the cell was `observed` (`observed_cells` of the frames
+    the map fused: the same for every map given the same frames); without `observed`, when the
+    view's normalised variance is below `known_variance` (a map's own notion of known).
     """
     pile = true_height > level
     close = jnp.abs(view.height - true_height) <= tolerance
-    known = view.variance < known_variance
+    known = view.variance < known_variance if observed is None else observed
     return pile & close & known, pile
+
+
+def observed_cells(
+    grid: GroundGrid,
+    depth: Float[Array, "H W"],
+    K: Float[Array, "3 3"],
+    T_world_cam: Float[Array, "4 4"],
+) -> Bool[Array, "Gy Gx"]:
+    """The ground cells of `grid` holding at least one return of a z-depth frame (0: none): the
+    world ``(x, y)`` of each return's point, binned; returns off the grid are dropped."""
+    points, valid = depth_to_world(depth, K, T_world_cam)
+    xy = points.reshape(-1, 3)[:, :2]
+    rel = (xy - grid.origin[None, :]) / grid.resolution
+    ny, nx = grid.shape
+    on = valid.reshape(-1) & jnp.all((rel >= 0) & (rel < jnp.asarray([[nx, ny]], rel.dtype)), -1)
+    row, col = jax.vmap(lambda p: cell_index(grid, p))(xy)
+    flat = jnp.where(on, row * nx + col, ny * nx)
+    hit = jnp.zeros(ny * nx + 1, bool).at[flat].set(True)
+    return hit[:-1].reshape(grid.shape)
 
 
 def coverage_percent(view: MapView, true_height: Float[Array, "H W"], **kwargs) -> Array:

@@ -35,22 +35,26 @@ times `exp(N(0, rotation_sigma²) per axis)` (rad), drawn from `key`. Extents: t
 At the loop's 72 x 96 camera (f = 72 px) a 0.15 m tag at 2 m is 5 px wide and is never read;
 at the D435's 640 x 480 (f = 447 px) it is 34 px wide.
 
-**`System1Perceiver`: Chapter 5's System 1 on the depth image alone.** The frame's depth (and
-colour, for the hue filter) back-projected into a camera-frame cloud (`pose.from_depth`), then
-`pose.detect_surfaces` with the brick class's extents (`config.dims`, known as the thesis'
-bricks are): every surface that passes the rectangle test (or, with
+**`System1Perceiver`: Chapter 5's System 1 on the frame alone.** The frame's depth and colour
+back-projected into a camera-frame cloud (`pose.from_depth`), then, for each brick class the
+robot knows (`classes`: its extents and a hue window, as the thesis' bricks are known by size
+and colour), `pose.detect_surfaces` with that class's extents and the thesis' colour filter
+(eq. 5.17: the class's hue window, and a saturation floor that drops the grey ground; without
+it a 480 x 640 frame of a pile on the ground at 2-3 m overflows System 1's neighbour search
+and every frame is degraded): every surface that passes the rectangle test (or, with
 `partial_faces="visibility"`, was placed from its unoccluded edge) is a detection at its object
 centre (the face centre half the model depth inward) with the surface's frame (x along the
 face's longer edge, z into the brick), in the world through the camera's pose; its score is
 eq. 5.22's `s_f`; extents are the model's, ordered along that frame (the matched face's longer
 and shorter edges, then the depth behind it). No identity (`ident = -1`). A degraded frame
 (capacity overflow, unfinished region growing) gives no detections. It reads no ground truth:
-`world` is ignored.
+`world` is ignored. Detections of the classes are concatenated (`C` slots per class).
 """
 
 from __future__ import annotations
 
 import abc
+import dataclasses
 
 import equinox as eqx
 import jax
@@ -64,7 +68,9 @@ from scenes.camera import Camera, depth_to_points, project
 from scenes.render import RGBD
 
 __all__ = [
+    "THESIS_CLASSES",
     "AbstractPerceiver",
+    "BrickClass",
     "BrickDetections",
     "SensorWorld",
     "System1Perceiver",
@@ -257,23 +263,63 @@ class TagPerceiver(AbstractPerceiver):
         )
 
 
-class System1Perceiver(AbstractPerceiver):
-    """System 1 on the frame's depth image (module docstring).
+class BrickClass(eqx.Module):
+    """A brick class the robot knows: full `dims` (m) and the `hue_low`-`hue_high` window
+    (degrees, HSV) of its colour."""
 
-    **Fields:** `config` (`pose.System1Config`; its `dims` are the brick class's extents, m;
-    static options stay static), `max_depth` (m, returns beyond are dropped, 3.0).
+    dims: tuple[float, float, float]
+    hue_low: float
+    hue_high: float
+
+
+# The thesis' classes (section 5.3.1; colours `scenes.bricks.BRICK_RGBA`: hues 129, 223, 29
+# degrees), windows of +-40 degrees or so: a colour filter "does not have to be strict".
+THESIS_CLASSES = (
+    BrickClass((0.6, 0.2, 0.2), 90.0, 170.0),  # green
+    BrickClass((1.2, 0.2, 0.2), 185.0, 260.0),  # blue
+    BrickClass((1.8, 0.2, 0.2), 5.0, 55.0),  # orange
+)
+
+
+class System1Perceiver(AbstractPerceiver):
+    """System 1 on the frame's depth and colour, once per brick class (module docstring).
+
+    **Fields:** `classes` (the `BrickClass`es; default `THESIS_CLASSES`); `config`
+    (`pose.System1Config`: every number but each class's `dims` and hue window; by default
+    its colour filter on with `min_saturation` 0.3, the thesis' distance limit (eq. 5.16)
+    `z_limit` 1.5 m, and `max_candidates` 512), `max_depth` (m, returns beyond are dropped
+    before the cloud is built, 3.0).
+
+    The distance limit is the thesis' answer to depth noise that grows with range: the D435
+    model's sigma is 1.1 cm at 1 m, 4.1 cm at 2 m and 9.1 cm at 3 m (`scenes.noise.D435`), and
+    beyond about 1.5 m its planes no longer pass the rectangle test. The noisy cloud's normal
+    search needs 512 neighbour candidates where a clean one needs 256 (with 256, every frame of
+    the loop's piles from 1.3 m was degraded).
     """
 
-    config: System1Config = System1Config(dims=(0.6, 0.2, 0.2))
+    classes: tuple[BrickClass, ...] = THESIS_CLASSES
+    config: System1Config = System1Config(
+        use_hue=True, min_saturation=0.3, z_limit=1.5, max_candidates=512
+    )
     max_depth: float = eqx.field(static=True, default=3.0)
 
     def perceive(
         self, frame: RGBD, camera: Camera, world: SensorWorld, key: Array
     ) -> BrickDetections:
-        del world, key  # the depth image alone
+        del world, key  # the frame alone
         dtype = frame.depth.dtype
         cloud = from_depth(frame.depth, camera.K.astype(dtype), frame.rgb, max_depth=self.max_depth)
-        out = detect_surfaces(cloud, self.config)
+        parts = []
+        for c in self.classes:
+            config = dataclasses.replace(
+                self.config, dims=c.dims, hue_low=c.hue_low, hue_high=c.hue_high
+            )
+            parts.append(self._one_class(cloud, camera, config))
+        return jax.tree.map(lambda *a: jnp.concatenate(a), *parts)
+
+    def _one_class(self, cloud, camera: Camera, config: System1Config) -> BrickDetections:
+        dtype = cloud.points.dtype
+        out = detect_surfaces(cloud, config)
         s = out.surfaces
         ok = (s.is_rectangle | s.placed) & s.valid & ~out.degraded
         R_cam = s.frames.axes  # (C, 3, 3): x longer edge, z into the brick
@@ -281,7 +327,7 @@ class System1Perceiver(AbstractPerceiver):
         T = camera.T_world_cam.astype(dtype)
         centre = centre_cam @ T[:3, :3].T + T[:3, 3][None, :]
         rotation = jnp.einsum("ij,cjk->cik", T[:3, :3], R_cam)
-        dims = jnp.sort(jnp.asarray(self.config.dims, dtype))  # ascending
+        dims = jnp.sort(jnp.asarray(config.dims, dtype))  # ascending
         # the matched face's edges: the model dimensions other than the depth behind it
         k = jnp.argmin(jnp.abs(dims[None, :] - s.depth[:, None]), axis=1)
         rest = jnp.where(jnp.arange(3)[None, :] == k[:, None], -jnp.inf, dims[None, :])

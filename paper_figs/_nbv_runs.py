@@ -10,8 +10,10 @@ section 4.3.2.2. Piles are dropped from a key per run and settled by MJX.
 
 **Perception.** The robot knows bricks only through a perceiver reading its 480 x 640 frames
 (`nbv.perceivers`): `PERCEIVERS` names them, ``"system1"`` (Chapter 5's System 1 on the depth
-image, the tables' main rows), ``"tag"`` (the thesis' AR tags, modelled) and ``"oracle"`` (the
-renderer's object ids at the exact poses: an upper bound, labelled so in every table).
+and colour image, once per brick class the scenes hold: the green class alone in quick mode,
+the thesis' three with ``--full``; the tables' main rows), ``"tag"`` (the thesis' AR tags,
+modelled) and ``"oracle"`` (the renderer's object ids at the exact poses: an upper bound,
+labelled so in every table).
 
 **Seeds.** The loop's options and defaults were chosen from failure analyses of runs 0-4 of each
 case: those are the *development* runs (`DEV_RUNS`). Tables report on *evaluation* runs
@@ -46,7 +48,7 @@ from nbv.candidates import CandidateSpec
 from nbv.episode import EpisodeSpec, Stages, run_episodes
 from nbv.gpis_adapter import GPISMapSpec
 from nbv.grid import GroundGrid
-from nbv.perceivers import System1Perceiver, TagPerceiver
+from nbv.perceivers import THESIS_CLASSES, System1Perceiver, TagPerceiver
 from nbv.utility import UtilitySpec, UtilityWeights
 from paper_figs._cache import cached
 from scenes.bricks import GREEN
@@ -61,7 +63,7 @@ METHOD_NAMES = {
     "random": "(2) OctoMap + dynamic + random",
 }
 QUICK_BATCH = 4
-PERCEIVERS = {"system1": System1Perceiver(), "tag": TagPerceiver(), "oracle": None}
+PERCEIVERS = ("system1", "tag", "oracle")
 PERCEIVER_NAMES = {
     "system1": "System 1 perceiver",
     "tag": "tag perceiver (AR tags modelled)",
@@ -112,9 +114,20 @@ def case_model(k: int, quick: bool):
     return _MODELS[key]
 
 
+def make_perceiver(name: str, quick: bool):
+    """The perceiver of a name of `PERCEIVERS` (None for the oracle)."""
+    if name == "system1":
+        return System1Perceiver(classes=THESIS_CLASSES[:1] if quick else THESIS_CLASSES)
+    if name == "tag":
+        return TagPerceiver()
+    if name == "oracle":
+        return None
+    raise ValueError(f"perceiver must be one of {PERCEIVERS}, got {name!r}")
+
+
 def episode_spec(quick: bool, perceiver: str = MAIN_PERCEIVER) -> EpisodeSpec:
     """The episode options of the experiments (the loop's own: `EpisodeSpec`'s defaults, with
-    uncovered picks, detours and the closer rings) with the perceiver `PERCEIVERS[perceiver]`."""
+    uncovered picks, detours and the closer rings) with the perceiver named `perceiver`."""
     s = SETTINGS[quick]
     return EpisodeSpec(
         grid=GroundGrid.around([0.0, 0.0], s["half"], 0.1),
@@ -129,7 +142,7 @@ def episode_spec(quick: bool, perceiver: str = MAIN_PERCEIVER) -> EpisodeSpec:
         cycles=s["cycles"],
         pick_steps=s["pick_steps"],
         noise=D435,
-        perceiver=PERCEIVERS[perceiver],
+        perceiver=make_perceiver(perceiver, quick),
     )
 
 
@@ -264,7 +277,7 @@ def run_slots(
     perceiver: str = MAIN_PERCEIVER,
 ) -> dict:
     """Per-cycle records (numpy ``[T, slots]``) of `method` on the slots (cached as `name`),
-    with the perceiver `PERCEIVERS[perceiver]`.
+    with the perceiver named `perceiver` (`PERCEIVERS`).
 
     `weights` are per slot (default: all 1). With ``record=True`` the NBV decisions come back
     too (``"decisions"``, leading axes ``[T, slots]``). In quick mode the slots run in batches

@@ -5,15 +5,10 @@ surrogate of the episode objective (softmax policy over the candidates; expected
 and pick success; gradients through the GPIS variance), keeping them non-negative by a softplus.
 Only the four weights a one-decision surrogate informs are fitted (`nbv.learn.TRAINABLE`);
 travel and the failure penalty stay hand-set. Training decisions are every NBV decision of ours
-in Table 4.2's runs (the hand-set weights); case 3's decisions are held back for early stopping
-(the step with the best validation objective is kept, the hand-set weights if none beats them);
-the fitted weights then run on the evaluation runs (`EVAL_RUNS`, never tuned on) beside the hand-set ones, same
-scenes, same budget, same loop (`EpisodeSpec`'s defaults: uncovered picks, the base's detours
-round seen obstacles, the closer rings of candidates when the regular one offers no brick in
-reach; at thesis size, without the detours one held-out run's base stood trapped by a seen
-obstacle for 22 cycles, and without the closer rings two runs of case 2 ran out of cycles with
-the last bricks of a wide pile beyond the arm from every view, which says nothing about the
-weights).
+in Table 4.2's development runs (`DEV_RUNS`, the hand-set weights); case 3's decisions are held
+back for early stopping (the step with the best validation objective is kept, the hand-set
+weights if none beats them); the fitted weights then run on the evaluation runs (`EVAL_RUNS`,
+never tuned on) beside the hand-set ones: same scenes, keys, budget and loop, compared paired.
 """
 
 from __future__ import annotations

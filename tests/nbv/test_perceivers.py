@@ -226,15 +226,26 @@ def test_update_tracks_vmaps_like_a_loop(dtype):
 
 
 def test_system1_perceiver_finds_bricks_from_depth_alone():
-    from nbv.perceivers import System1Perceiver
+    import dataclasses
+
+    from nbv.perceivers import BrickClass, System1Perceiver
+
+    DEFAULT_S1 = System1Perceiver().config
 
     m, q, world = _scene([((2.0, 0.0, 0.1), 0.4), ((2.2, 0.8, 0.1), -0.3)])
     cam = realsense_d435(
         height=240, width=320, T_world_cam=look_at([0.3, 0.2, 1.6], [2.0, 0.4, 0.1])
     )
     frame = render(m, q, cam)
-    p = System1Perceiver()
+    # red bricks, seen from 2.3 m in a noise-free frame: a red class, the distance limit at 3 m
+    red = BrickClass((0.6, 0.2, 0.2), 340.0, 20.0)
+    p = System1Perceiver(classes=(red,), config=dataclasses.replace(DEFAULT_S1, z_limit=3.0))
     det = jax.jit(p.perceive)(frame, cam, world, jax.random.key(0))
+    # the thesis' classes (green, blue, orange) filter red out; the default 1.5 m limit drops them
+    for other in (System1Perceiver(), dataclasses.replace(p, config=DEFAULT_S1)):
+        assert not np.asarray(
+            jax.jit(other.perceive)(frame, cam, world, jax.random.key(0)).valid
+        ).any()
     # it reads no ground truth: a world of NaNs gives the same detections
     nan_world = jax.tree.map(
         lambda a: jnp.full_like(a, jnp.nan) if a.dtype.kind == "f" else a, world
