@@ -24,10 +24,10 @@
   have: uncovered picks, detours, closer rings); picks on the believed pose: `GraspSpec`;
 - learned weights: `Decision`, `surrogate`, `fit` (`TRAINABLE`: the weights it fits by default
   in `paper_figs`);
-- perception: perceivers (`AbstractPerceiver`; `System1Perceiver`: Chapter 5's System 1 on the
-  depth image; `TagPerceiver`: the thesis' AR tags modelled as that sensor behaves) give
-  `BrickDetections` from one frame; the belief over bricks across views is `Tracks`
-  (`update_tracks`, `remove_track`, `TrackSpec`).
+- perception: perceivers (`AbstractPerceiver`; `System1Perceiver`: Chapter 5's System 1 per
+  brick class; `System2Perceiver`: System 2's boxes above the ground; `TagPerceiver`: the
+  thesis' AR tags modelled as that sensor behaves) give `BrickDetections` from one frame; the
+  belief over bricks across views is `Tracks` (`update_tracks`, `remove_track`, `TrackSpec`).
 """
 
 from nbv import status
@@ -76,6 +76,7 @@ from nbv.perceivers import (
     BrickDetections,
     SensorWorld,
     System1Perceiver,
+    System2Perceiver,
     TagPerceiver,
 )
 from nbv.planning import AbstractPlanner, FrontierPlanner, RandomPlanner, UtilityPlanner
@@ -120,6 +121,7 @@ __all__ = [
     "BrickDetections",
     "SensorWorld",
     "System1Perceiver",
+    "System2Perceiver",
     "TagPerceiver",
     "TrackSpec",
     "Tracks",

@@ -49,6 +49,13 @@ eq. 5.22's `s_f`; extents are the model's, ordered along that frame (the matched
 and shorter edges, then the depth behind it). No identity (`ident = -1`). A degraded frame
 (capacity overflow, unfinished region growing) gives no detections. It reads no ground truth:
 `world` is ignored. Detections of the classes are concatenated (`C` slots per class).
+
+**`System2Perceiver`: Chapter 5's System 2 on the frame's depth.** The cloud as above, then
+`pose.system2` (the supporting plane by RANSAC, the points above it clustered, a gravity box per
+cluster): every valid box is a detection at the box's centre with its axes and measured extents,
+in the world through the camera's pose, score 1, no identity. Its boxes are of *objects above the
+ground*: bricks touching each other cluster into one box, so in a pile a detection is often a
+group of bricks, not one. It reads no ground truth.
 """
 
 from __future__ import annotations
@@ -64,6 +71,7 @@ from jaxtyping import Array, Bool, Float, Int
 from pose.cloud import from_depth
 from pose.rotation_averaging import quaternion_exp, quaternion_to_matrix
 from pose.system1 import System1Config, detect_surfaces
+from pose.system2 import System2Config, system2
 from scenes.camera import Camera, depth_to_points, project
 from scenes.render import RGBD
 
@@ -74,6 +82,7 @@ __all__ = [
     "BrickDetections",
     "SensorWorld",
     "System1Perceiver",
+    "System2Perceiver",
     "TagPerceiver",
     "tag_visibility",
 ]
@@ -341,5 +350,41 @@ class System1Perceiver(AbstractPerceiver):
             extents=jnp.where(ok[:, None], extents, 0),
             ident=jnp.full(ok.shape, -1, jnp.int32),
             score=jnp.where(ok, s.scores[:, 3], 0).astype(dtype),
+            valid=ok,
+        )
+
+
+class System2Perceiver(AbstractPerceiver):
+    """System 2 on the frame's depth (module docstring).
+
+    **Fields:** `config` (`pose.System2Config`; default 2 cm voxels, points within 2 m, a 3 cm
+    RANSAC threshold and 4 cm clustering radius, for the D435's noise at the loop's range),
+    `max_depth` (m, returns beyond are dropped before the cloud is built, 3.0).
+    """
+
+    config: System2Config = System2Config(
+        leaf=0.02, max_distance=2.0, ransac_threshold=0.03, cluster_tolerance=0.04
+    )
+    max_depth: float = eqx.field(static=True, default=3.0)
+
+    def perceive(
+        self, frame: RGBD, camera: Camera, world: SensorWorld, key: Array
+    ) -> BrickDetections:
+        del world  # the frame alone
+        dtype = frame.depth.dtype
+        cloud = from_depth(frame.depth, camera.K.astype(dtype), frame.rgb, max_depth=self.max_depth)
+        out = system2(key, cloud, self.config)
+        ok = out.valid
+        T = camera.T_world_cam.astype(dtype)
+        b = out.boxes
+        centre = b.center @ T[:3, :3].T + T[:3, 3][None, :]
+        rotation = jnp.einsum("ij,cjk->cik", T[:3, :3], b.rotation)
+        eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotation.shape)
+        return BrickDetections(
+            centre=jnp.where(ok[:, None], centre, 0),
+            rotation=jnp.where(ok[:, None, None], rotation, eye),
+            extents=jnp.where(ok[:, None], b.extent, 0),
+            ident=jnp.full(ok.shape, -1, jnp.int32),
+            score=ok.astype(dtype),
             valid=ok,
         )

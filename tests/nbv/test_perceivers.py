@@ -265,3 +265,29 @@ def test_system1_perceiver_finds_bricks_from_depth_alone():
     pos = np.asarray(tr.position)[alive]
     for t in truth:
         assert np.linalg.norm(pos - t, axis=1).min() < 0.02
+
+
+def test_system2_perceiver_boxes_bricks_apart_on_the_ground():
+    from nbv.perceivers import System2Perceiver
+
+    m, q, world = _scene([((1.2, -0.3, 0.1), 0.3), ((1.3, 0.4, 0.1), -0.4)])
+    cam = realsense_d435(
+        height=240, width=320, T_world_cam=look_at([0.0, 0.0, 0.9], [1.25, 0.0, 0.1])
+    )
+    frame = render(m, q, cam)
+    p = System2Perceiver()
+    det = jax.jit(p.perceive)(frame, cam, world, jax.random.key(0))
+    v = np.asarray(det.valid)
+    assert v.sum() == 2
+    truth = np.asarray(world.position)
+    err = np.linalg.norm(np.asarray(det.centre)[v][:, None] - truth[None], axis=2).min(1)
+    assert (err < 0.05).all(), err
+    # the boxes are about the bricks' size, in the world frame
+    ext = np.sort(np.asarray(det.extents)[v], axis=1)
+    np.testing.assert_allclose(ext, [[0.2, 0.2, 0.6]] * 2, atol=0.06)
+    # it reads no ground truth
+    nan_world = jax.tree.map(
+        lambda a: jnp.full_like(a, jnp.nan) if a.dtype.kind == "f" else a, world
+    )
+    same = jax.jit(p.perceive)(frame, cam, nan_world, jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(same.centre), np.asarray(det.centre))
