@@ -418,11 +418,7 @@ class Stages:
             "cells": jax.vmap(single.cells),
             "see": jax.vmap(single.see),
             "phantoms": jax.vmap(single.phantoms),
-            "plan": jax.vmap(lambda v, st, w: plan(v, st, w, s)),
-            "plan_frontier": jax.vmap(
-                lambda v, st, w: plan(v, st, w, s, move_on=True, unvisited=True)
-            ),
-            "plan_random": jax.vmap(lambda k, v, st: plan_random(k, v, st, s)),
+            **{name: _planner_fn(p, s) for name, p in _BUILTIN_PLANNERS.items()},
             "drive": jax.vmap(single.drive),
             "pick": jax.vmap(single.pick),
             "measure": jax.vmap(single.measure),
@@ -446,25 +442,14 @@ class Stages:
         return jax.jit(fn)
 
     def planner_stage(self, planner: AbstractPlanner) -> Callable:
-        """The batched, jitted `planner.plan`: ``(view, state, weights, key) -> (selection,
-        candidates, utility)`` (built once per planner). Ours and the baselines reuse the
-        stages `plan`, `plan_frontier` and `plan_random`."""
-        if isinstance(planner, UtilityPlanner):
-            return lambda v, st, w, k: self.plan(v, st, w)
-        if isinstance(planner, FrontierPlanner):
-            return lambda v, st, w, k: self.plan_frontier(v, st, w)
-        if isinstance(planner, RandomPlanner):
-
-            def random_stage(v, st, w, k):
-                selection, cands = self.plan_random(k, v, st)
-                return selection, cands, None
-
-            return random_stage
+        """The batched, jitted `planner.plan`: ``(view, state, weights, key=None) ->
+        (selection, candidates, utility)``. The three built-in planners' stages are built with
+        the others (`plan`, `plan_frontier`, `plan_random`); any other planner's on first use."""
+        for name, p in _BUILTIN_PLANNERS.items():
+            if p == planner:
+                return getattr(self, name)
         if planner not in self._planners:
-            s = self.spec
-            self._planners[planner] = self._compile(
-                jax.vmap(lambda v, st, w, k: planner.plan(v, st, w, k, s))
-            )
+            self._planners[planner] = self._compile(_planner_fn(planner, self.spec))
         return self._planners[planner]
 
     def sharded(self, sharding: jax.sharding.NamedSharding) -> Stages:
@@ -474,6 +459,19 @@ class Stages:
         if sharding not in self._shards:
             self._shards[sharding] = Stages(self.model, self.spec, sharding, self.mapper)
         return self._shards[sharding]
+
+
+_BUILTIN_PLANNERS = {
+    "plan": UtilityPlanner(),
+    "plan_frontier": FrontierPlanner(),
+    "plan_random": RandomPlanner(),
+}
+
+
+def _planner_fn(planner: AbstractPlanner, spec: EpisodeSpec) -> Callable:
+    """`planner.plan` vmapped over scenes; the key may be left out (a planner without random
+    choices)."""
+    return jax.vmap(lambda v, st, w, k=None: planner.plan(v, st, w, k, spec))
 
 
 def _empty_maps(spec: EpisodeSpec, count: int, dtype, mapper: AbstractPureMapper | None = None):

@@ -300,10 +300,10 @@ class System1Perceiver(AbstractPerceiver):
     before the cloud is built, 3.0).
 
     The distance limit is the thesis' answer to depth noise that grows with range: the D435
-    model's sigma is 1.1 cm at 1 m, 4.1 cm at 2 m and 9.1 cm at 3 m (`scenes.noise.D435`), and
-    beyond about 1.5 m its planes no longer pass the rectangle test. The noisy cloud's normal
-    search needs 512 neighbour candidates where a clean one needs 256 (with 256, every frame of
-    the loop's piles from 1.3 m was degraded).
+    model's sigma is 1.1 cm at 1 m, 4.1 cm at 2 m and 9.1 cm at 3 m (`scenes.noise.D435`), too
+    much for the rectangle test's planes beyond about 1.5 m; the noisy cloud's normal search
+    needs 512 neighbour candidates where a clean one needs 256 (else it overflows, and a
+    degraded frame gives no detections).
     """
 
     classes: tuple[BrickClass, ...] = THESIS_CLASSES

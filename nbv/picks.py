@@ -86,10 +86,10 @@ def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickO
     falls = jnp.where(success, result.falls, 0)
     n = model.n_objects
     if state.tracks is None:
-        attempted = choice.valid & (jnp.arange(belief.valid.shape[0]) == b)
-        belief = eqx.tree_at(lambda b_: b_.valid, belief, belief.valid & ~attempted)
-        # the oracle's slots are the bricks: the lifted one leaves too
-        belief = eqx.tree_at(lambda b_: b_.valid, belief, belief.valid & ~(jnp.arange(n) == index))
+        # the oracle's slots are the bricks: the one aimed at and the one lifted leave
+        slots = jnp.arange(n)
+        gone = (choice.valid & (slots == b)) | (slots == index)
+        belief = eqx.tree_at(lambda b_: b_.valid, belief, belief.valid & ~gone)
         tracks = None
     else:
         tracks = remove_track(state.tracks, jnp.where(choice.valid, b, -1))
