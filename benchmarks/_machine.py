@@ -59,6 +59,23 @@ def median_time(fn, repeats: int, *, warmup: bool = False) -> float:
     return median_seconds(fn, repeats, warmup=warmup)
 
 
+def interleaved_median_times(fns: dict, repeats: int) -> dict:
+    """Median seconds of each callable of `fns`, the calls interleaved (one of each, in turn,
+    `repeats` rounds, after one warm-up round): on a shared machine whose speed drifts within
+    minutes, each ratio then compares calls made moments apart."""
+    import time
+
+    for fn in fns.values():
+        fn()
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: sorted(t)[len(t) // 2] for name, t in times.items()}
+
+
 def use_platform(device: str) -> None:
     """Run JAX on `device` ("cpu" or "gpu": CUDA) and import the packages from the checkout
     (this folder holds scripts named like them, which would shadow them). Call before jax."""

@@ -13,7 +13,9 @@
   the vectorised JAX form against the numba reference (same inputs; labels checked equal).
 
 Times are medians of `--repeats` runs after a warm-up (compilation excluded), with
-`block_until_ready`; "in jit" is the same work called from inside a caller's `jax.jit`.
+`block_until_ready`; "in jit" is the same work called from inside a caller's `jax.jit`. System
+2's pipelines and Open3D's are timed interleaved (one call of each in turn), so each ratio
+compares calls made moments apart on a machine whose speed drifts.
 
     python benchmarks/pose.py --device cpu --json out.json
     python benchmarks/pose.py --device gpu --data-dir .devdata/pointclouds
@@ -81,43 +83,39 @@ def bench_system2(args, repeats):
     rows = []
     names = ("learn0", "test0") if args.quick else ("learn0", "learn5", "learn17", "test0")
     jitted = jax.jit(lambda k, c: system2(k, c, cfg))
+    # the same pipeline with PCA boxes (Open3D's oriented boxes are PCA boxes too)
+    pca_cfg = dataclasses.replace(cfg, box="pca")
     for name in names:
         path = args.data_dir / "pcl_data" / "mOSD" / f"{name}.pcd"
         cloud = jax.device_put(load_pcd(path))
         key = jax.random.key(0)
         det = jax.block_until_ready(system2(key, cloud, cfg))
-        t_ours = median_time(
-            lambda: jax.block_until_ready(system2(key, cloud, cfg)),  # noqa: B023
-            repeats,
-        )
-        t_jit = median_time(lambda: jax.block_until_ready(jitted(key, cloud)), repeats)  # noqa: B023
-        row = {
-            "case": f"System 2, mOSD {name}",
-            "points": int(cloud.capacity),
-            "clusters": int(det.count),
-            "ours_ms": 1e3 * t_ours,
-            "in_jit_ms": 1e3 * t_jit,
+        arms = {
+            "ours": lambda: jax.block_until_ready(system2(key, cloud, cfg)),  # noqa: B023
+            "in_jit": lambda: jax.block_until_ready(jitted(key, cloud)),  # noqa: B023
+            "pca": lambda: jax.block_until_ready(system2(key, cloud, pca_cfg)),  # noqa: B023
         }
         if not args.skip_open3d:
             pts = read_pcd(path).points
             pts = pts[np.isfinite(pts).all(1)].astype(np.float64)
             boxes = open3d_system2(pts)
+            arms["open3d"] = lambda: open3d_system2(pts)  # noqa: B023
+        t = _machine.interleaved_median_times(arms, repeats)
+        row = {
+            "case": f"System 2, mOSD {name}",
+            "points": int(cloud.capacity),
+            "clusters": int(det.count),
+            "ours_ms": 1e3 * t["ours"],
+            "in_jit_ms": 1e3 * t["in_jit"],
+        }
+        pca_row = {"case": f"System 2 (PCA boxes), mOSD {name}", "ours_ms": 1e3 * t["pca"]}
+        if "open3d" in t:
             row["open3d_clusters"] = len(boxes)
-            row["open3d_ms"] = 1e3 * median_time(lambda: open3d_system2(pts), repeats)  # noqa: B023
+            row["open3d_ms"] = pca_row["open3d_ms"] = 1e3 * t["open3d"]
             row["ratio"] = row["open3d_ms"] / row["ours_ms"]
-        rows.append(row)
-        print_row(row)
-        # the same pipeline with PCA boxes (Open3D's oriented boxes are PCA boxes too)
-        pca_cfg = dataclasses.replace(cfg, box="pca")
-        t_pca = median_time(
-            lambda: jax.block_until_ready(system2(key, cloud, pca_cfg)),  # noqa: B023
-            repeats,
-        )
-        pca_row = {"case": f"System 2 (PCA boxes), mOSD {name}", "ours_ms": 1e3 * t_pca}
-        if "open3d_ms" in row:
-            pca_row["open3d_ms"] = row["open3d_ms"]
             pca_row["ratio"] = row["open3d_ms"] / pca_row["ours_ms"]
-        rows.append(pca_row)
+        rows += [row, pca_row]
+        print_row(row)
         print_row(pca_row)
     return rows
 

@@ -26,6 +26,8 @@ from pose.neighbours import Neighbours, default_table_size, radius_neighbours
 
 __all__ = ["Clusters", "euclidean_clusters", "labels_from_roots"]
 
+_ONE_BLOCK = 4096  # clouds of at most this many slots query their neighbours in one block
+
 
 class Clusters(eqx.Module):
     """Clusters of a cloud.
@@ -117,6 +119,9 @@ def _euclidean_clusters(
             max_neighbours=max_neighbours,
             max_candidates=max_candidates,
             table_size=table_size,
+            # a few thousand queries in one block: the CPU's per-block loop costs more than
+            # its caches save at this size (measured: 1.3 against 2.2 ms at 2048 slots)
+            chunk=None if points.shape[0] <= _ONE_BLOCK else -1,
             with_distance=False,
         )
         root, converged, _ = connected_components(

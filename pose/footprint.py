@@ -75,6 +75,7 @@ from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from pose.boxes import OrientedBox
+from pose.cloud import compaction_index
 
 __all__ = [
     "FootprintRectangles",
@@ -87,6 +88,7 @@ __all__ = [
 
 _COARSE, _CANDIDATES, _SUBDIVISIONS, _LEVELS = 90, 4, 8, 5  # the search's default sizes
 _SHIFTS = 12  # mean-shift steps of a seen face
+_HULL_DIRECTIONS = 16  # support directions of the hull prefilter's inscribed polygon
 _PEAK = 2.0  # a seen face's density mode is at least this many times the density 3 h inside
 _GRAZING = 0.5  # a face is seen by a camera within 60 degrees of its outward normal
 _CHUNK_ELEMENTS = 2**20  # projections (points x 4 x angles) evaluated at once
@@ -148,44 +150,9 @@ def _spans(q, seg, has, n_labels, angles):
     return lo1, hi1, lo2, hi2
 
 
-def footprint_rectangles(
-    q: Float[ArrayLike, "N 2"],
-    labels: Int[ArrayLike, " N"],
-    n_labels: int,
-    *,
-    criterion: str = "area",
-    coarse: int = _COARSE,
-    candidates: int = _CANDIDATES,
-    subdivisions: int = _SUBDIVISIONS,
-    levels: int = _LEVELS,
-) -> FootprintRectangles:
-    """The minimum-area (or minimum-perimeter) enclosing rectangle of each group `labels == c`.
-
-    Coarse-to-fine search over the angle (module docstring); label `-1`, labels `>= n_labels`
-    and non-finite points belong to no group.
-
-    **Arguments:** `q` (`float[N, 2]`, any planar frame, metres), `labels` (`int[N]`),
-    `n_labels` (static), static `criterion` (`"area"`: `w h`; `"perimeter"`: `w + h`) and the
-    search's static sizes `coarse`, `candidates`, `subdivisions`, `levels`.
-
-    **Returns:** `FootprintRectangles` with a leading axis of `n_labels`, in `q`'s frame.
-    """
-    q = jnp.asarray(q)
-    labels = jnp.asarray(labels)
+def _search(q, seg, has, n_labels, criterion, coarse, candidates, subdivisions, levels):
+    """The coarse-to-fine angle search on label-sorted points: `(theta, lo1, hi1, lo2, hi2)`."""
     dtype = q.dtype
-    ok = (labels >= 0) & (labels < n_labels) & jnp.all(jnp.isfinite(q), axis=1)
-    seg = jnp.where(ok, labels, n_labels)
-    q = jnp.where(ok[:, None], q, 0)
-    # ordered by label: every angle's extremes are then sorted segment reductions
-    order = jnp.argsort(seg, stable=True)
-    seg, q = seg[order], q[order]
-    count = jax.ops.segment_sum(
-        (seg < n_labels).astype(jnp.int32), seg, n_labels + 1, indices_are_sorted=True
-    )[:n_labels]
-    has = count > 0
-
-    if criterion not in ("area", "perimeter"):
-        raise ValueError(f"criterion must be 'area' or 'perimeter', got {criterion!r}")
 
     def direct(angles):
         lo1, hi1, lo2, hi2 = _spans(q, seg, has, n_labels, angles)
@@ -230,6 +197,124 @@ def footprint_rectangles(
     theta = jnp.take_along_axis(best, jnp.argmin(final, axis=1)[:, None], 1)[:, 0]
     theta = jnp.mod(theta, jnp.pi / 2)
     lo1, hi1, lo2, hi2 = (x[:, 0] for x in _spans(q, seg, has, n_labels, theta[:, None]))
+    return theta, lo1, hi1, lo2, hi2
+
+
+def _hull_tiers(hull_slots: int) -> tuple[int, ...]:
+    """The packed sizes tried for the hull candidates: a quarter and a half of `hull_slots`
+    (those of at least 32) and `hull_slots`."""
+    sizes = {s for s in (hull_slots // 4, hull_slots // 2) if s >= 32} | {hull_slots}
+    return tuple(sorted(sizes))
+
+
+def _hull_candidates(q, seg, n_labels, directions=_HULL_DIRECTIONS):
+    """Whether each point may be a vertex of its group's convex hull (Akl-Toussaint).
+
+    The group's support points along `directions` equally spaced directions (the first point,
+    in order, attaining each maximum of `q . d_k`), taken in the directions' counterclockwise
+    order, are vertices of a convex polygon inscribed in the group's hull. A point strictly
+    inside it, `cross(v_{k+1} - v_k, q - v_k) > tol |v_{k+1} - v_k|` for every edge of nonzero
+    length (`tol` 64 eps times the group's size), is interior to the hull, so it attains no
+    extreme of any projection `q . a` and no rectangle depends on it. `bool[N]`: members
+    not so excluded (every hull vertex among them).
+    """
+    dtype = q.dtype
+    n = q.shape[0]
+    ang = jnp.arange(directions, dtype=dtype) * (2 * jnp.pi / directions)
+    d = jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=1)  # (D, 2)
+    proj = q @ d.T  # (N, D)
+    member = seg < n_labels
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
+    top = jax.ops.segment_max(
+        jnp.where(member[:, None], proj, -big), seg, n_labels + 1, indices_are_sorted=True
+    )  # (C + 1, D)
+    at_top = member[:, None] & (proj == top[seg])
+    first = jax.ops.segment_min(
+        jnp.where(at_top, jnp.arange(n)[:, None], n), seg, n_labels + 1, indices_are_sorted=True
+    )[:n_labels]
+    v = q[jnp.clip(first, 0, n - 1)]  # (C, D, 2) the inscribed polygon, counterclockwise
+    e = jnp.roll(v, -1, axis=1) - v
+    length = jnp.sqrt(jnp.sum(e**2, axis=2))  # (C, D)
+    reach = jnp.max(jnp.abs(jnp.where(member[:, None], proj, 0)), axis=1)  # |q|_inf-like
+    scale = jax.ops.segment_max(reach, seg, n_labels + 1, indices_are_sorted=True)[:n_labels]
+    tol = 64 * jnp.finfo(dtype).eps * scale  # (C,)
+    own = jnp.clip(seg, 0, n_labels - 1)
+    rel = q[:, None, :] - v[own]  # (N, D, 2)
+    eo = e[own]
+    cross = eo[..., 0] * rel[..., 1] - eo[..., 1] * rel[..., 0]
+    inside = jnp.all((length[own] == 0) | (cross > tol[own][:, None] * length[own]), axis=1)
+    return member & ~inside
+
+
+def footprint_rectangles(
+    q: Float[ArrayLike, "N 2"],
+    labels: Int[ArrayLike, " N"],
+    n_labels: int,
+    *,
+    criterion: str = "area",
+    coarse: int = _COARSE,
+    candidates: int = _CANDIDATES,
+    subdivisions: int = _SUBDIVISIONS,
+    levels: int = _LEVELS,
+    hull_slots: int | None = None,
+) -> FootprintRectangles:
+    """The minimum-area (or minimum-perimeter) enclosing rectangle of each group `labels == c`.
+
+    Coarse-to-fine search over the angle (module docstring); label `-1`, labels `>= n_labels`
+    and non-finite points belong to no group.
+
+    **Arguments:** `q` (`float[N, 2]`, any planar frame, metres), `labels` (`int[N]`),
+    `n_labels` (static), static `criterion` (`"area"`: `w h`; `"perimeter"`: `w + h`), the
+    search's static sizes `coarse`, `candidates`, `subdivisions`, `levels`, and static
+    `hull_slots`: `None` searches over every point; an int first drops the points that are
+    no group's hull vertex (an inscribed polygon's interior, Akl-Toussaint) and searches
+    over the rest only, packed into the smallest of `hull_slots // 4`, `hull_slots // 2`
+    and `hull_slots` slots that holds them (all points when neither does; a `lax.switch`, so under `vmap` every
+    search runs): the same rectangles, in less time when the groups are dense.
+
+    **Returns:** `FootprintRectangles` with a leading axis of `n_labels`, in `q`'s frame.
+    """
+    q = jnp.asarray(q)
+    labels = jnp.asarray(labels)
+    dtype = q.dtype
+    ok = (labels >= 0) & (labels < n_labels) & jnp.all(jnp.isfinite(q), axis=1)
+    seg = jnp.where(ok, labels, n_labels)
+    q = jnp.where(ok[:, None], q, 0)
+    # ordered by label: every angle's extremes are then sorted segment reductions
+    order = jnp.argsort(seg, stable=True)
+    seg, q = seg[order], q[order]
+    count = jax.ops.segment_sum(
+        (seg < n_labels).astype(jnp.int32), seg, n_labels + 1, indices_are_sorted=True
+    )[:n_labels]
+    has = count > 0
+
+    if criterion not in ("area", "perimeter"):
+        raise ValueError(f"criterion must be 'area' or 'perimeter', got {criterion!r}")
+
+    search = (criterion, coarse, candidates, subdivisions, levels)
+    if hull_slots is None or hull_slots >= q.shape[0]:
+        theta, lo1, hi1, lo2, hi2 = _search(q, seg, has, n_labels, *search)
+    else:
+        # only the hull's vertices bound a rectangle: the search runs on the points that may
+        # be one, packed in order into `hull_slots` slots, when they fit (the same extremes,
+        # so the same rectangles)
+        keep = _hull_candidates(q, seg, n_labels)
+        tiers = _hull_tiers(hull_slots)
+        kept = jnp.sum(keep, dtype=jnp.int32)
+
+        def packed(slots):
+            def run():
+                slot, _ = compaction_index(keep, slots)
+                q_k = jnp.zeros((slots, 2), dtype).at[slot].set(q, mode="drop")
+                seg_k = jnp.full((slots,), n_labels, seg.dtype).at[slot].set(seg, mode="drop")
+                return _search(q_k, seg_k, has, n_labels, *search)
+
+            return run
+
+        branches = [packed(s) for s in tiers] + [lambda: _search(q, seg, has, n_labels, *search)]
+        tier = sum((kept > s).astype(jnp.int32) for s in tiers)
+        theta, lo1, hi1, lo2, hi2 = lax.switch(tier, branches)
+
     cos, sin = jnp.cos(theta), jnp.sin(theta)
     m1, m2 = (lo1 + hi1) / 2, (lo2 + hi2) / 2
     center = jnp.stack([m1 * cos - m2 * sin, m1 * sin + m2 * cos], axis=1)
@@ -262,6 +347,7 @@ def gravity_boxes(
     criterion: str = "perimeter",
     bandwidth: float | Float[ArrayLike, ""] | None = None,
     min_height: float | Float[ArrayLike, ""] = 0.0,
+    hull_slots: int | None = None,
 ) -> tuple[OrientedBox, Bool[Array, " C"]]:
     """A gravity-aligned box for each label `0..n_labels-1` (module docstring).
 
@@ -279,6 +365,7 @@ def gravity_boxes(
       width `h` (m, traced) for the seen faces (module docstring).
     - `min_height`: the footprint takes the points at least this high above the plane (m,
       traced; the height `H` takes them all).
+    - `hull_slots`: static, passed to `footprint_rectangles` (the same boxes).
 
     **Returns:** `(boxes, valid)`: `OrientedBox` with leading axis `C` (axes: footprint long
     side, short side, up) and `bool[C]`; invalid slots are zero boxes.
@@ -329,7 +416,9 @@ def gravity_boxes(
     # plane fit left over, clustered with an object, would widen it)
     foot = ok & (heights >= jnp.asarray(min_height, dtype))
     wf = foot.astype(dtype)
-    rect = footprint_rectangles(q, jnp.where(foot, labels, -1), n_labels, criterion=criterion)
+    rect = footprint_rectangles(
+        q, jnp.where(foot, labels, -1), n_labels, criterion=criterion, hull_slots=hull_slots
+    )
     cos, sin = jnp.cos(rect.angle), jnp.sin(rect.angle)
     a1 = cos[:, None] * e1[None, :] + sin[:, None] * e2[None, :]  # (C, 3)
     a2 = -sin[:, None] * e1[None, :] + cos[:, None] * e2[None, :]

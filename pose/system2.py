@@ -86,6 +86,9 @@ class System2Config(eqx.Module):
     - `footprint_min_height`: the gravity box's footprint takes a cluster's points at least
       this high above the plane (m): ground noise left above the RANSAC threshold and
       clustered with an object stays out of it.
+    - `footprint_slots`: static, the footprint search runs on the clusters' possible hull
+      vertices packed into this many slots when they fit (`pose.footprint_rectangles`'
+      `hull_slots`: the same boxes, less work; `None`: on every point).
     """
 
     leaf: float = 0.01
@@ -107,6 +110,7 @@ class System2Config(eqx.Module):
     faces: str = eqx.field(static=True, default="mode")
     face_bandwidth: float = 0.03
     footprint_min_height: float = 0.0
+    footprint_slots: int | None = eqx.field(static=True, default=512)
 
     def __check_init__(self):
         if self.box not in ("gravity", "pca"):
@@ -185,17 +189,21 @@ def boxes_per_label(
     return OrientedBox(center=centre, rotation=frames.axes, extent=hi - lo), frames
 
 
-def _gravity_boxes(points, labels, plane: Plane, cameras, config: System2Config):
-    """`gravity_boxes` of the labelled points; in `cluster_slots` compacted slots when they fit.
+def _boxes(points, labels, plane: Plane, cameras, config: System2Config):
+    """The clusters' PCA frames and boxes (`config.box`): `(boxes, fitted, frames)`, computed
+    in `cluster_slots` compacted slots when the labelled points fit.
 
-    The fit's per-point work (footprint projections at every search angle, the faces' mean
-    shift) scales with the slots it is given, and the clusters are few of the voxel cloud's
-    slots: packing the labelled points (in order) gives the same boxes at a fraction of the
-    work. A `lax.cond`, so under `vmap` both branches run.
+    The fits' per-point work (PCA moments; the gravity box's footprint projections and the
+    faces' mean shift) scales with the slots it is given, and the clusters are few of the
+    voxel cloud's slots: packing the labelled points (in order) gives the same boxes at a
+    fraction of the work. A `lax.cond`, so under `vmap` both branches run.
     """
 
     def fit(p, lab):
-        return gravity_boxes(
+        pca_boxes, frames = boxes_per_label(p, lab, config.max_clusters)
+        if config.box == "pca":
+            return pca_boxes, frames.count > 0, frames
+        boxes, fitted = gravity_boxes(
             p,
             lab,
             config.max_clusters,
@@ -205,7 +213,9 @@ def _gravity_boxes(points, labels, plane: Plane, cameras, config: System2Config)
             criterion=config.footprint,
             bandwidth=config.face_bandwidth if config.faces == "mode" else None,
             min_height=config.footprint_min_height,
+            hull_slots=config.footprint_slots,
         )
+        return boxes, fitted, frames
 
     slots = config.cluster_slots
     if slots is None or slots >= points.shape[0]:
@@ -242,12 +252,8 @@ def _detect(key, cloud: Cloud, index, camera, cameras, config: System2Config) ->
         max_candidates=config.max_candidates,
         slots=config.cluster_slots,
     )
-    pca_boxes, frames = boxes_per_label(objects.points, clusters.labels, config.max_clusters)
-    if config.box == "pca":
-        boxes, valid = pca_boxes, clusters.valid
-    else:
-        boxes, fitted = _gravity_boxes(objects.points, clusters.labels, plane, cameras, config)
-        valid = clusters.valid & fitted
+    boxes, fitted, frames = _boxes(objects.points, clusters.labels, plane, cameras, config)
+    valid = clusters.valid & fitted
     return Detections(
         boxes=boxes,
         corners=box_corners(boxes),
@@ -287,7 +293,10 @@ def system2(
     nothing stands on it.
     """
     config = System2Config() if config is None else config
-    return _system2(key, cloud, jnp.asarray(camera, cloud.points.dtype), config)
+    dtype = cloud.points.dtype
+    # a numpy centre for a Python one: `jnp.asarray` of a tuple costs about 0.5 ms a call
+    camera = camera.astype(dtype) if isinstance(camera, jax.Array) else np.asarray(camera, dtype)
+    return _system2(key, cloud, camera, config)
 
 
 @jax.jit

@@ -103,6 +103,42 @@ def test_footprint_per_label_and_vmap_equal_loop(x64):
         np.testing.assert_allclose(np.asarray(vm.center)[i], np.asarray(one.center), atol=1e-9)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_hull_prefilter_keeps_every_hull_vertex_and_the_same_rectangles(dtype):
+    """`hull_slots` searches only the possible hull vertices: every vertex scipy's hull names
+    survives the prefilter, and the rectangles are bitwise those of the full search (and of
+    its fallback when the survivors do not fit)."""
+    from pose.footprint import _hull_candidates
+
+    rng = np.random.default_rng(7)
+    fit = {
+        s: jax.jit(
+            lambda q, l, s=s: footprint_rectangles(q, l, 5, criterion="perimeter", hull_slots=s)
+        )
+        for s in (None, 800, 200, 8)
+    }
+    dropped = 0
+    for _ in range(12):
+        qs = [random_footprint(rng, int(rng.integers(40, 300))) for _ in range(4)]
+        q = np.concatenate(qs).astype(dtype)
+        labels = np.repeat(np.arange(4), [len(x) for x in qs])
+        labels[rng.uniform(size=len(q)) < 0.1] = -1
+        order = np.argsort(np.where(labels >= 0, labels, 5), kind="stable")
+        seg = np.where(labels >= 0, labels, 5)[order]
+        keep = np.asarray(_hull_candidates(jnp.asarray(q[order]), jnp.asarray(seg), 5))
+        for c in range(4):
+            own = q[order][seg == c].astype(np.float64)
+            vertices = ConvexHull(own).vertices
+            assert keep[seg == c][vertices].all()
+            dropped += int((~keep[seg == c]).sum())
+        ref = fit[None](q, labels)
+        for s in (800, 200, 8):
+            got = fit[s](q, labels)
+            for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(got), strict=True):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert dropped > 0.5 * 12 * 4 * 40  # the filter removes most interior points
+
+
 def box_frame(yaw, tilt=(0.0, 0.0, 0.0)):
     """World-from-box rotation: `yaw` about the plane's normal, the plane tilted by `tilt`."""
     T = Rotation.from_rotvec(tilt).as_matrix()
