@@ -44,7 +44,8 @@ it a 480 x 640 frame of a pile on the ground at 2-3 m overflows System 1's neigh
 and every frame is degraded): every surface that passes the rectangle test (or, with
 `partial_faces="visibility"`, was placed from its unoccluded edge) is a detection at its object
 centre (the face centre half the model depth inward) with the surface's frame (x along the
-face's longer edge, z into the brick), in the world through the camera's pose; its score is
+face's longer edge, z into the brick), in the world through the camera's pose, unless its box
+reaches below the ground the robot stands on (`ground_z`); its score is
 eq. 5.22's `s_f`; extents are the model's, ordered along that frame (the matched face's longer
 and shorter edges, then the depth behind it). No identity (`ident = -1`). A degraded frame
 (capacity overflow, unfinished region growing) gives no detections. It reads no ground truth:
@@ -297,7 +298,14 @@ class System1Perceiver(AbstractPerceiver):
     (`pose.System1Config`: every number but each class's `dims` and hue window; by default
     its colour filter on with `min_saturation` 0.3, the thesis' distance limit (eq. 5.16)
     `z_limit` 1.5 m, and `max_candidates` 512), `max_depth` (m, returns beyond are dropped
-    before the cloud is built, 3.0).
+    before the cloud is built, 3.0), `ground_z` (m, the height of the ground the robot stands
+    on, 0; `None`: no check) and `ground_tolerance` (m, 0.05): a detection whose box reaches
+    more than `ground_tolerance` below the ground is dropped.
+
+    The ground check: a square piece of a long brick's top face matches the class's square
+    end face, which puts the brick upright with its centre half its length below the face, so
+    under the ground (on a thesis-sized pile, every detection more than 0.2 m off was such a
+    reading).
 
     The distance limit is the thesis' answer to depth noise that grows with range: the D435
     model's sigma is 1.1 cm at 1 m, 4.1 cm at 2 m and 9.1 cm at 3 m (`scenes.noise.D435`), too
@@ -311,6 +319,8 @@ class System1Perceiver(AbstractPerceiver):
         use_hue=True, min_saturation=0.3, z_limit=1.5, max_candidates=512
     )
     max_depth: float = eqx.field(static=True, default=3.0)
+    ground_z: float | None = 0.0
+    ground_tolerance: float = 0.05
 
     def perceive(
         self, frame: RGBD, camera: Camera, world: SensorWorld, key: Array
@@ -343,6 +353,12 @@ class System1Perceiver(AbstractPerceiver):
         a = jnp.max(rest, axis=1)
         b = jnp.sort(rest, axis=1)[:, 1]  # the middle value: the other remaining edge
         extents = jnp.stack([a, b, s.depth], axis=1)
+        if self.ground_z is not None:
+            # the robot stands on the ground: a box reaching below it is a wrong reading of
+            # the face (a square piece of a long top face taken for an end face puts the brick
+            # upright, its centre half its length under the ground)
+            half_z = 0.5 * jnp.sum(jnp.abs(rotation[:, 2, :]) * extents, axis=1)
+            ok = ok & (centre[:, 2] - half_z >= self.ground_z - self.ground_tolerance)
         eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotation.shape)
         return BrickDetections(
             centre=jnp.where(ok[:, None], centre, 0),

@@ -267,6 +267,48 @@ def test_system1_perceiver_finds_bricks_from_depth_alone():
         assert np.linalg.norm(pos - t, axis=1).min() < 0.02
 
 
+def test_system1_perceiver_rejects_a_reading_below_the_ground():
+    import dataclasses
+
+    from nbv.perceivers import BrickClass, System1Perceiver
+
+    # a 0.2 m red cube on the ground, seen from above: its square top matches the end face
+    # of a 1.2 m brick class, read as a brick standing upright with its centre 0.6 m under
+    # that face, 0.4 m under the ground; the robot knows it stands on the ground
+    m = build_scene([primitive("box", (0.2, 0.2, 0.2), (1, 0, 0, 1), (1.6, 0.0, 0.1), _qz(0.3))])
+    q = m.qpos0()
+    world = SensorWorld(
+        object_positions(m, q), quat_to_matrix(object_quaternions(m, q)), m.extents,
+        jnp.ones(1, bool),
+    )
+    cam = realsense_d435(height=240, width=320, T_world_cam=look_at([0.9, 0.0, 1.0], [1.6, 0, 0]))
+    frame = render(m, q, cam)
+    long_red = BrickClass((1.2, 0.2, 0.2), 340.0, 20.0)
+    p = System1Perceiver(
+        classes=(long_red,),
+        config=dataclasses.replace(System1Perceiver().config, z_limit=3.0, min_surface_points=20),
+    )
+    naive = jax.jit(dataclasses.replace(p, ground_z=None).perceive)(
+        frame, cam, world, jax.random.key(0)
+    )
+    v = np.asarray(naive.valid)
+    under = v & (np.asarray(naive.centre)[:, 2] < -0.3)  # the upright reading
+    assert under.any()
+    # (its side faces read as end faces of a lying brick, whose box stays above the ground)
+    det = jax.jit(p.perceive)(frame, cam, world, jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(det.valid), v & ~under)
+    # a real brick lying on the ground stays
+    m2, q2, world2 = _scene([((1.6, 0.0, 0.1), 0.3)])
+    frame2 = render(m2, q2, cam)
+    green_red = BrickClass((0.6, 0.2, 0.2), 340.0, 20.0)
+    p2 = dataclasses.replace(p, classes=(green_red,))
+    det2 = jax.jit(p2.perceive)(frame2, cam, world2, jax.random.key(0))
+    v2 = np.asarray(det2.valid)
+    assert v2.any()
+    err = np.linalg.norm(np.asarray(det2.centre)[v2] - np.asarray(world2.position)[0], axis=1)
+    assert (err < 0.03).all()
+
+
 def test_system2_perceiver_boxes_bricks_apart_on_the_ground():
     from nbv.perceivers import System2Perceiver
 
