@@ -201,8 +201,8 @@ def _search(q, seg, has, n_labels, criterion, coarse, candidates, subdivisions, 
 
 
 def _hull_tiers(hull_slots: int) -> tuple[int, ...]:
-    """The packed sizes tried for the hull candidates: a quarter and a half of `hull_slots`
-    (those of at least 32) and `hull_slots`."""
+    """The packed sizes for the hull candidates, ascending: `hull_slots // 4` and
+    `hull_slots // 2` (those of at least 32 slots) and `hull_slots`."""
     sizes = {s for s in (hull_slots // 4, hull_slots // 2) if s >= 32} | {hull_slots}
     return tuple(sorted(sizes))
 
@@ -235,8 +235,8 @@ def _hull_candidates(q, seg, n_labels, directions=_HULL_DIRECTIONS):
     v = q[jnp.clip(first, 0, n - 1)]  # (C, D, 2) the inscribed polygon, counterclockwise
     e = jnp.roll(v, -1, axis=1) - v
     length = jnp.sqrt(jnp.sum(e**2, axis=2))  # (C, D)
-    reach = jnp.max(jnp.abs(jnp.where(member[:, None], proj, 0)), axis=1)  # |q|_inf-like
-    scale = jax.ops.segment_max(reach, seg, n_labels + 1, indices_are_sorted=True)[:n_labels]
+    # the group's size: its largest support value (a member reaches it, so it is finite)
+    scale = jnp.max(jnp.abs(jnp.where(top > -big, top, 0)), axis=1)[:n_labels]
     tol = 64 * jnp.finfo(dtype).eps * scale  # (C,)
     own = jnp.clip(seg, 0, n_labels - 1)
     rel = q[:, None, :] - v[own]  # (N, D, 2)
