@@ -269,8 +269,9 @@ def footprint_rectangles(
     `hull_slots`: `None` searches over every point; an int first drops the points that are
     no group's hull vertex (an inscribed polygon's interior, Akl-Toussaint) and searches
     over the rest only, packed into the smallest of `hull_slots // 4`, `hull_slots // 2`
-    and `hull_slots` slots that holds them (all points when neither does; a `lax.switch`, so under `vmap` every
-    search runs): the same rectangles, in less time when the groups are dense.
+    and `hull_slots` slots that holds them (all points when none does; a `lax.switch`, so
+    under `vmap` every search runs): the same rectangles, in less time when the groups are
+    dense.
 
     **Returns:** `FootprintRectangles` with a leading axis of `n_labels`, in `q`'s frame.
     """
