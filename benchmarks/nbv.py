@@ -283,7 +283,7 @@ def stage_breakdown(stages, sims, start, repeats):
         "observe (render)": lambda: stages.observe(state.sim, state.pose, keys),
         "see bricks (perceiver: render + read + tracks)": lambda: stages.see(state, frames, keys),
         "GPIS update (fusion)": lambda: stages.update_map(maps, frames),
-        "pick (MJX re-settle x2)": lambda: stages.pick(state),
+        "pick (MJX re-settle x2)": lambda: stages.pick(state, view),
         "map view (GPIS queries)": lambda: stages.map_view(maps),
     }
     row = {"name": "cycle stages (ours)", "scenes": int(n)}

@@ -87,7 +87,10 @@ class EpisodeSpec(eqx.Module):
     field of view as the map's camera); `tracking` (`nbv.tracks.TrackSpec`: association gate,
     confirmation, fading) over `track_slots` slots (static; default twice the scene's bricks);
     `grasp` (`nbv.grasp.GraspSpec`: where a pick on the believed pose must land on the true
-    top face to lift it).
+    top face to lift it); `cover_margin` (static, m; default 0.1; None: off): a believed brick
+    whose top-face centre lies more than this under the map's top surface there (the map of
+    the last cycle, the method's own) is passed over while another is in reach: something
+    lies across it that the perceiver has not read (`nbv.select.choose_brick`).
     """
 
     grid: GroundGrid
@@ -117,6 +120,7 @@ class EpisodeSpec(eqx.Module):
     tracking: TrackSpec = TrackSpec()
     track_slots: int | None = eqx.field(static=True, default=None)
     grasp: GraspSpec = GraspSpec()
+    cover_margin: float | None = eqx.field(static=True, default=0.1)
 
 
 def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:

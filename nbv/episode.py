@@ -60,7 +60,9 @@ reach (`EpisodeSpec.pick_uncovered`, on by default; the pick order values only t
 while some view reaches one, `utility.covered_bricks`). With ``pick_uncovered=False`` it picks
 as the thesis did, the highest brick in reach. The magnet aims at the believed top face and
 lifts the true brick it meets there only within `EpisodeSpec.grasp`'s tolerances (centre
-offset, tilt, height; `nbv.grasp`); otherwise the pick fails and the brick stays. Either way the
+offset, tilt, height; `nbv.grasp`); otherwise the pick fails and the brick stays. A believed
+brick under something the map (the method's own, from the last cycle) shows above its top face
+is passed over while another is in reach (`EpisodeSpec.cover_margin`). Either way the
 believed brick leaves the belief (seen again, it returns) and a failure is recorded for the
 failure penalty. A lifted brick's points leave the map with it (`EpisodeSpec.forget_picked`,
 every method's map; the box as believed): the robot knows what it lifted and from where, while
@@ -266,7 +268,7 @@ class _Ops(NamedTuple):
     observe: Callable
     cells: Callable  # (observed, frames) -> observed
     see: Callable
-    pick: Callable
+    pick: Callable  # (state, map view) -> PickOutcome
     update_map: Callable
     forget: Callable  # (maps, box, success) -> maps
     map_view: Callable
@@ -315,7 +317,7 @@ def cycle(ops: _Ops, carry: LoopCarry, weights: UtilityWeights, record: bool = F
     decided = ops.decision(carry.view, cands, state, truth) if record else None
     state, collided = ops.drive(state, selection, cands, truth)
     state, maps, observed, sensor_key = _look(ops, state, maps, carry.observed, carry.sensor_key)
-    outcome = ops.pick(state)
+    outcome = ops.pick(state, carry.view)
     state = outcome.state
     maps = ops.forget(maps, outcome.box, outcome.success)
     state, maps, observed, sensor_key = _look(ops, state, maps, observed, sensor_key)
@@ -367,7 +369,7 @@ def _single_ops(model: SceneModel, spec: EpisodeSpec, mapper, planner) -> _Ops:
         observe=lambda sim, pose, k: observe(m, sim, pose, k, s),
         cells=lambda o, f: o | observed_cells(s.grid, f.depth, f.K, f.T_world_cam),
         see=lambda st, f, k: see(m, st, f, k, s),
-        pick=lambda st: pick_brick(m, st, s),
+        pick=lambda st, v: pick_brick(m, st, s, v),
         update_map=lambda mp, f: mapper.update(mp, f, s),
         forget=forget,
         map_view=lambda mp: mapper.view(mp, s),

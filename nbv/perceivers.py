@@ -307,6 +307,25 @@ class System1Perceiver(AbstractPerceiver):
     under the ground (on a thesis-sized pile, every detection more than 0.2 m off was such a
     reading).
 
+    **Edges** (`edges`, on by default; off: System 1's rectangles alone). A face's extent is
+    known only where the frame shows where it ends. Each side of a surface is tested by
+    `edge_samples` points along it at each of `edge_offsets` (m) past it, in the surface's
+    plane, projected into the frame's depth image: the side is an *end* when at least
+    `min_through` of those points lie inside the image with a return more than `edge_margin`
+    (m) beyond them (the rays pass behind the plane, so the face stops there); a side out of
+    the image, under an occluder or continuing in the plane is not. Then:
+
+    - a rectangle matched to a square face (the class's end face, with the brick's length
+      behind it) is kept only when every side is an end but the one facing down (where the
+      ground or a brick below meets it): a square piece of a long face cut by the image
+      border or an occluder matches that face too, and would put a brick where none is;
+    - a partial surface (one full edge, the other short; `pose.Surfaces.partial`) of a long
+      face (not the end face), its visible run at least the short edge, with one end along
+      its short axis and the other not is placed from that end: the face runs the model
+      edge from it, into the hidden side, provided at most `max_hidden_through` of the
+      points along the hidden part's centre line are seen through. Long bricks near the
+      camera, whose faces run out of the image, are read this way.
+
     The distance limit is the thesis' answer to depth noise that grows with range: the D435
     model's sigma is 1.1 cm at 1 m, 4.1 cm at 2 m and 9.1 cm at 3 m (`scenes.noise.D435`), too
     much for the rectangle test's planes beyond about 1.5 m; the noisy cloud's normal search
@@ -321,6 +340,12 @@ class System1Perceiver(AbstractPerceiver):
     max_depth: float = eqx.field(static=True, default=3.0)
     ground_z: float | None = 0.0
     ground_tolerance: float = 0.05
+    edges: bool = eqx.field(static=True, default=True)
+    edge_margin: float | Array = 0.05
+    edge_offsets: tuple[float, ...] = eqx.field(static=True, default=(0.03, 0.06))
+    edge_samples: int = eqx.field(static=True, default=8)
+    min_through: float | Array = 0.6
+    max_hidden_through: float | Array = 0.2
 
     def perceive(
         self, frame: RGBD, camera: Camera, world: SensorWorld, key: Array
@@ -333,17 +358,26 @@ class System1Perceiver(AbstractPerceiver):
             config = dataclasses.replace(
                 self.config, dims=c.dims, hue_low=c.hue_low, hue_high=c.hue_high
             )
-            parts.append(self._one_class(cloud, camera, config))
+            parts.append(self._one_class(cloud, frame.depth, camera, config))
         return jax.tree.map(lambda *a: jnp.concatenate(a), *parts)
 
-    def _one_class(self, cloud, camera: Camera, config: System1Config) -> BrickDetections:
+    def _one_class(self, cloud, depth, camera: Camera, config: System1Config) -> BrickDetections:
         dtype = cloud.points.dtype
         out = detect_surfaces(cloud, config)
         s = out.surfaces
         ok = (s.is_rectangle | s.placed) & s.valid & ~out.degraded
-        R_cam = s.frames.axes  # (C, 3, 3): x longer edge, z into the brick
-        centre_cam = s.centre + (s.depth / 2)[:, None] * R_cam[:, :, 2]
         T = camera.T_world_cam.astype(dtype)
+        face, R_cam = s.centre, s.frames.axes  # R_cam (C, 3, 3): x longer edge, z inward
+        if self.edges:
+            ok, face, R_cam = self._edge_checks(s, ok, depth, camera, config)
+            ok = ok & ~out.degraded
+        # into the brick is away from the camera along the ray to the face, not along the
+        # optical axis (System 1's `orient_towards`): a face seen obliquely near the image's
+        # edge can have its normal across the optical axis; a half turn about y fixes it
+        flip = jnp.sum(R_cam[:, :, 2] * face, axis=1) < 0
+        half_turn = jnp.asarray([-1.0, 1.0, -1.0], dtype)[None, None, :]
+        R_cam = jnp.where(flip[:, None, None], R_cam * half_turn, R_cam)
+        centre_cam = face + (s.depth / 2)[:, None] * R_cam[:, :, 2]
         centre = centre_cam @ T[:3, :3].T + T[:3, 3][None, :]
         rotation = jnp.einsum("ij,cjk->cik", T[:3, :3], R_cam)
         dims = jnp.sort(jnp.asarray(config.dims, dtype))  # ascending
@@ -368,6 +402,105 @@ class System1Perceiver(AbstractPerceiver):
             score=jnp.where(ok, s.scores[:, 3], 0).astype(dtype),
             valid=ok,
         )
+
+    def _edge_checks(self, s, ok, depth, camera: Camera, config: System1Config):
+        """The edge tests of the class docstring: which surfaces stay detections, and their
+        face centres (camera frame; partial surfaces placed from their end)."""
+        dtype = s.centre.dtype
+        h, w = depth.shape
+        K = camera.K.astype(dtype)
+        mean, axes, lo, hi = s.frames.mean, s.frames.axes, s.lower, s.upper
+        n = self.edge_samples
+        t = (jnp.arange(n, dtype=dtype) + 0.5) / n  # along a side, its ends left out
+        margin = jnp.asarray(self.edge_margin, dtype)
+
+        def sample(ux, uy):
+            """The fraction of points `(ux, uy)` (in-plane, `(C, P)`) seen through, and of
+            those inside the image with a return."""
+            p = mean[:, None, :] + axes[:, None, :, 0] * ux[..., None]
+            p = p + axes[:, None, :, 1] * uy[..., None]
+            z = p[..., 2]
+            zs = jnp.where(z > 1e-6, z, 1.0)
+            u = K[0, 0] * p[..., 0] / zs + K[0, 2]
+            v = K[1, 1] * p[..., 1] / zs + K[1, 2]
+            inside = (z > 1e-6) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+            ui = jnp.clip(jnp.round(u), 0, w - 1).astype(jnp.int32)
+            vi = jnp.clip(jnp.round(v), 0, h - 1).astype(jnp.int32)
+            d = depth[vi, ui]
+            seen = inside & (d > 0)
+            through = seen & (d > z + margin)
+            count = ux.shape[-1]
+            return jnp.sum(through, -1) / count, jnp.sum(seen, -1) / count
+
+        def along(a, b):  # (C, n) points between a and b
+            return a[:, None] + (b - a)[:, None] * t[None, :]
+
+        ends = []
+        for axis in (0, 1):
+            other = 1 - axis
+            for sign in (1.0, -1.0):
+                edge = jnp.where(sign > 0, hi[:, axis], lo[:, axis])
+                us, vs = [], []
+                for off in self.edge_offsets:
+                    us.append(jnp.broadcast_to((edge + sign * off)[:, None], (edge.shape[0], n)))
+                    vs.append(along(lo[:, other], hi[:, other]))
+                uk, uj = jnp.concatenate(us, 1), jnp.concatenate(vs, 1)
+                ux, uy = (uk, uj) if axis == 0 else (uj, uk)
+                through, _ = sample(ux, uy)
+                ends.append(through >= self.min_through)
+        end = jnp.stack(ends, 1)  # (C, 4): +x, -x, +y, -y
+        # which side faces down in the world (where the ground or a brick below meets it)
+        Rw = camera.T_world_cam[:3, :3].astype(dtype)
+        out_dirs = jnp.stack([axes[:, :, 0], -axes[:, :, 0], axes[:, :, 1], -axes[:, :, 1]], 1)
+        down_z = jnp.einsum("j,cfj->cf", Rw[2], out_dirs)
+        down = jnp.argmin(down_z, axis=1)
+        excused = (jnp.arange(4)[None, :] == down[:, None]) & (down_z < -0.5)
+        dims = jnp.asarray(config.dims, dtype)
+        square = s.depth > jnp.max(dims) - 1e-6 * jnp.max(dims)  # the end face, length behind
+        # a square end face when the class has one (every brick here: 0.2 x 0.2 ends)
+        square = square & (jnp.max(dims) > jnp.min(dims))
+        square_ok = jnp.all(end | excused, axis=1)
+        keep = ok & (~(s.is_rectangle & square) | square_ok)
+
+        # partial surfaces: placed from their one end along the short axis
+        k = s.short_axis
+        m = s.short_model
+        plus = jnp.where(k == 0, end[:, 0], end[:, 2])
+        minus = jnp.where(k == 0, end[:, 1], end[:, 3])
+        lo_k = jnp.where(k == 0, lo[:, 0], lo[:, 1])
+        hi_k = jnp.where(k == 0, hi[:, 0], hi[:, 1])
+        mid_j = jnp.where(k == 0, (lo[:, 1] + hi[:, 1]) / 2, (lo[:, 0] + hi[:, 0]) / 2)
+        # the face runs m from its end: [hi - m, hi] (its + end seen) or [lo, lo + m]
+        centre_k = jnp.where(plus, hi_k - m / 2, lo_k + m / 2)
+        # the hidden part's centre line must not be seen through
+        a = jnp.where(plus, hi_k - m, lo_k + 0.05)
+        b = jnp.where(plus, lo_k - 0.05, lo_k + m)
+        line_k = along(a, b)
+        line_j = jnp.broadcast_to(mid_j[:, None], line_k.shape)
+        ux, uy = jnp.where((k == 0)[:, None], line_k, line_j), jnp.where(
+            (k == 0)[:, None], line_j, line_k
+        )
+        through, seen = sample(ux, uy)
+        hidden_ok = through <= self.max_hidden_through * jnp.maximum(seen, 1e-6)
+        # only long faces are placed (a piece of an end face is too little to place a brick
+        # its length behind), and only from a visible run at least the face's short edge
+        long_face = s.depth < jnp.max(dims) - 1e-6 * jnp.max(dims)
+        placed = s.partial & s.valid & (plus ^ minus) & hidden_ok & long_face
+        placed = placed & (hi_k - lo_k >= jnp.min(dims) * (1 - config.rect_tolerance))
+        off = jnp.where(
+            (k == 0)[:, None],
+            jnp.stack([centre_k, mid_j], 1),
+            jnp.stack([mid_j, centre_k], 1),
+        )
+        placed_centre = mean + jnp.einsum("cij,cj->ci", axes[:, :, :2], off)
+        face = jnp.where(placed[:, None], placed_centre, s.centre)
+        # the brick's frame has x along the face's long model edge: a quarter turn about z
+        # where that edge is the cut one along y (a face cut along its long edge to less
+        # than its short one)
+        swap = placed & (k == 1) & (m > s.width * (1 + config.rect_tolerance))
+        turned = jnp.stack([axes[:, :, 1], -axes[:, :, 0], axes[:, :, 2]], axis=2)
+        axes_out = jnp.where(swap[:, None, None], turned, axes)
+        return keep | placed, face, axes_out
 
 
 class System2Perceiver(AbstractPerceiver):

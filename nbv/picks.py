@@ -17,6 +17,7 @@ from jaxtyping import Array, Bool, Float, Int
 from nbv import status
 from nbv.agent import AgentState, EpisodeSpec, scan_obstacles, true_height
 from nbv.grasp import Grasp, grasp
+from nbv.mapview import MapView
 from nbv.select import choose_brick
 from nbv.sensing import sensor_world
 from nbv.tracks import remove_track, tracks_belief
@@ -52,9 +53,13 @@ class PickOutcome(NamedTuple):
     attempted: Bool[Array, ""]
 
 
-def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickOutcome:
+def pick_brick(
+    model: SceneModel, state: AgentState, spec: EpisodeSpec, view: MapView | None = None
+) -> PickOutcome:
     """Pick the highest believed reachable brick (`choose_brick`) on its believed pose, re-settle
-    the pile and count the falls.
+    the pile and count the falls. With the robot's map `view` (and `spec.cover_margin` not
+    None), a brick under something the map shows above its top face is passed over while
+    another is in reach (`choose_brick`).
 
     The magnet aims at the believed top-face centre and lifts the true brick it meets there
     when it lands within `spec.grasp`'s tolerances (`nbv.grasp.grasp`); otherwise the pick
@@ -64,7 +69,10 @@ def pick_brick(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> PickO
     robot = spec.robot
     sim = state.sim
     belief = state.belief
-    choice = choose_brick(state.pose, belief, robot)
+    if spec.cover_margin is None:
+        view = None
+    margin = 0.1 if spec.cover_margin is None else spec.cover_margin
+    choice = choose_brick(state.pose, belief, robot, view, margin)
     b = jnp.maximum(choice.index, 0)
     world = sensor_world(model, sim)
     reach = brick_reachable(state.pose, BrickBelief(world.position, world.present), robot)

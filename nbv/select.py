@@ -15,6 +15,9 @@ from jaxtyping import Array, Bool, Float, Int
 
 from nbv import status
 from nbv.candidates import Candidates
+from nbv.grasp import top_face
+from nbv.grid import nearest
+from nbv.mapview import MapView
 from nbv.robot import RobotSpec
 from nbv.utility import FACTORS, BrickBelief, Utility, brick_reachable, covered_bricks
 
@@ -88,10 +91,21 @@ def select_random(key: Array, candidates: Candidates, current: Float[Array, "3"]
     return _selection(index, candidates, current, jnp.zeros(()), any_valid, code)
 
 
-def choose_brick(pose: Float[Array, "3"], bricks: BrickBelief, robot: RobotSpec) -> BrickChoice:
+def choose_brick(
+    pose: Float[Array, "3"],
+    bricks: BrickBelief,
+    robot: RobotSpec,
+    view: MapView | None = None,
+    cover_margin: float | Array = 0.1,
+) -> BrickChoice:
     """The highest known brick within reach of base `pose` (the pick-order rule of Fig. 4.3c)
     that no known brick rests on; the highest covered one only if every brick in reach is
     covered (`nbv.utility.covered_bricks`; without footprints in `bricks`, none is).
+
+    With a map `view` (and rotations and extents in `bricks`), a brick is covered too where
+    the map's top surface at its believed top-face centre, where the magnet lands, lies more
+    than `cover_margin` (m) above that face: something the map holds, known as a brick or not,
+    lies across it (the magnet would meet that first).
 
     Among the bricks one view reaches, the highest may still hold up one beyond the arm's
     reach: in Table 4.2's case 1 at thesis size, with the thesis' rule (no footprints), 58 of
@@ -99,6 +113,10 @@ def choose_brick(pose: Float[Array, "3"], bricks: BrickBelief, robot: RobotSpec)
     """
     ok = brick_reachable(pose, bricks, robot)
     free = ok & ~covered_bricks(bricks)
+    if view is not None and bricks.rotation is not None and bricks.extents is not None:
+        top, _, _ = top_face(bricks.position, bricks.rotation, bricks.extents)
+        mapped = jax.vmap(lambda xy: nearest(view.grid, view.height, xy))(top[:, :2])
+        free = free & ~(mapped > top[:, 2] + cover_margin)
     any_ok = jnp.any(ok)
     pool = jnp.where(jnp.any(free), free, ok)
     index = jnp.argmax(jnp.where(pool, bricks.position[:, 2], -jnp.inf))

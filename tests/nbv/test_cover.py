@@ -202,3 +202,26 @@ def test_choose_brick_passes_over_a_covered_top_and_falls_back_when_all_are_cove
     np.testing.assert_allclose(np.asarray(PICK_ORDER(both, only_covered, ROBOT)), [0.0, 0.7])
     fallback = PICK_ORDER(both, only_covered, ROBOT, jnp.asarray([True, False]))
     assert float(fallback[0]) == pytest.approx(0.5)
+
+
+def test_choose_brick_passes_over_a_brick_the_map_shows_something_across(x64):
+    from nbv.grid import GroundGrid, cell_centres
+    from nbv.mapview import MapView
+
+    pose = jnp.asarray([0.0, 0.0, 0.0])
+    x, y = _ahead(pose, 0.6)
+    # 0 (top face at 0.6 m) is the highest believed brick in reach, 1 (top at 0.2 m) is free
+    bricks = flat_bricks([(x, y, 0.5, 0.0, GREEN), (x - 0.1, y + 0.4, 0.1, 0.0, GREEN)])
+    grid = GroundGrid.around([0.0, 0.0], 2.0, 0.1)
+    near = np.linalg.norm(np.asarray(cell_centres(grid)) - np.asarray([x, y]), axis=-1) < 0.15
+    # the map shows a surface at 0.8 m over brick 0's top face: something the perceiver has
+    # not read lies across it
+    view = MapView.from_arrays(grid, np.where(near, 0.8, 0.0), np.zeros(grid.shape))
+    assert int(CHOOSE(pose, bricks, ROBOT).index) == 0  # no map: the highest
+    assert int(CHOOSE(pose, bricks, ROBOT, view).index) == 1
+    # a map level with the believed face (or below it) changes nothing
+    level = MapView.from_arrays(grid, np.where(near, 0.62, 0.0), np.zeros(grid.shape))
+    assert int(CHOOSE(pose, bricks, ROBOT, level).index) == 0
+    # every brick in reach under something: the highest of them, as for covered bricks
+    alone = with_valid(bricks, [True, False])
+    assert int(CHOOSE(pose, alone, ROBOT, view).index) == 0

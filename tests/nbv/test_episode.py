@@ -231,7 +231,7 @@ def test_a_pick_takes_the_brick_out_of_the_map(case):
     weights = jax.tree.map(lambda w: jnp.full((1,), w, start.dtype), UtilityWeights())
     selection, cands, _ = stages.plan(stages.map_view(maps), state, weights)
     state, _ = stages.drive(state, selection, cands, stages.true_height(state.sim))
-    outcome = stages.pick(state)
+    outcome = stages.pick(state, stages.map_view(maps))
     assert state.belief.half_axis is not None and outcome.state.belief.half_axis is not None
     assert bool(outcome.success[0])
     b = int(outcome.brick[0])

@@ -333,3 +333,42 @@ def test_system2_perceiver_boxes_bricks_apart_on_the_ground():
     )
     same = jax.jit(p.perceive)(frame, cam, nan_world, jax.random.key(0))
     np.testing.assert_array_equal(np.asarray(same.centre), np.asarray(det.centre))
+
+
+def test_system1_perceiver_places_a_long_brick_that_runs_out_of_the_image():
+    import dataclasses
+
+    from nbv.perceivers import BrickClass, System1Perceiver
+
+    # a 1.2 m red brick on the ground, seen from 0.9 m: its far end runs out of the image's
+    # left edge, so no face of it passes the rectangle test; its near end shows where it ends
+    m = build_scene([primitive("box", (1.2, 0.2, 0.2), (1, 0, 0, 1), (0.0, 0.0, 0.1), _qz(0.0))])
+    q = m.qpos0()
+    world = SensorWorld(
+        object_positions(m, q), quat_to_matrix(object_quaternions(m, q)), m.extents,
+        jnp.ones(1, bool),
+    )
+    cam = realsense_d435(
+        height=240, width=320, T_world_cam=look_at([0.0, -0.9, 0.6], [0.4, 0.0, 0.1])
+    )
+    frame = render(m, q, cam)
+    assert (np.asarray(frame.object)[:, 0] == 0).any()  # the brick reaches the image's edge
+    red = BrickClass((1.2, 0.2, 0.2), 340.0, 20.0)
+    p = System1Perceiver(
+        classes=(red,),
+        config=dataclasses.replace(System1Perceiver().config, z_limit=3.0, min_surface_points=20),
+    )
+    plain = jax.jit(dataclasses.replace(p, edges=False).perceive)(
+        frame, cam, world, jax.random.key(0)
+    )
+    assert not np.asarray(plain.valid).any()
+    det = jax.jit(p.perceive)(frame, cam, world, jax.random.key(0))
+    v = np.asarray(det.valid)
+    assert v.any()
+    truth = np.asarray(world.position)[0]
+    err = np.linalg.norm(np.asarray(det.centre)[v] - truth, axis=1)
+    assert (err < 0.02).all(), err
+    # the brick's long axis is world x (a half turn is the same box)
+    axis = np.asarray(det.rotation)[v][:, :, 0]
+    np.testing.assert_allclose(np.abs(axis[:, 0]), 1.0, atol=0.02)
+    np.testing.assert_allclose(np.sort(np.asarray(det.extents)[v], 1), [[0.2, 0.2, 1.2]] * v.sum())
