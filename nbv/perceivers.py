@@ -44,7 +44,9 @@ it a 480 x 640 frame of a pile on the ground at 2-3 m overflows System 1's neigh
 and every frame is degraded): every surface that passes the rectangle test (or, with
 `partial_faces="visibility"`, was placed from its unoccluded edge) is a detection at its object
 centre (the face centre half the model depth inward) with the surface's frame (x along the
-face's longer edge, z into the brick), in the world through the camera's pose, unless its box
+face's longer edge, z into the brick, away from the camera along the ray to the face), in the
+world through the camera's pose, kept only where the frame shows the face's ends (square
+end-face readings; partial long faces are placed from their one seen end; `edges`), unless its box
 reaches below the ground the robot stands on (`ground_z`); its score is
 eq. 5.22's `s_f`; extents are the model's, ordered along that frame (the matched face's longer
 and shorter edges, then the depth behind it). No identity (`ident = -1`). A degraded frame
@@ -325,6 +327,12 @@ class System1Perceiver(AbstractPerceiver):
       edge from it, into the hidden side, provided at most `max_hidden_through` of the
       points along the hidden part's centre line are seen through. Long bricks near the
       camera, whose faces run out of the image, are read this way.
+
+    Defaults: `edge_margin` 0.05 m (about twice the D435 model's sigma at 1.5 m),
+    `edge_offsets` (0.03, 0.06) m, `edge_samples` 8, `min_through` 0.6,
+    `max_hidden_through` 0.2. Every detection's inward axis (z, into the brick) points away
+    from the camera along the ray to its face: System 1 orients it along the optical axis,
+    which for a face seen obliquely near the image's edge can be the wrong side.
 
     The distance limit is the thesis' answer to depth noise that grows with range: the D435
     model's sigma is 1.1 cm at 1 m, 4.1 cm at 2 m and 9.1 cm at 3 m (`scenes.noise.D435`), too
