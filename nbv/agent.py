@@ -90,7 +90,13 @@ class EpisodeSpec(eqx.Module):
     top face to lift it); `cover_margin` (static, m; default 0.1; None: off): a believed brick
     whose top-face centre lies more than this under the map's top surface there (the map of
     the last cycle, the method's own) is passed over while another is in reach: something
-    lies across it that the perceiver has not read (`nbv.select.choose_brick`).
+    lies across it that the perceiver has not read (`nbv.select.choose_brick`); `aim_memory`
+    (static, m; default None: off; e.g. 0.1): where a pick aimed and failed is remembered
+    until a pick succeeds, and the belief leaves out the bricks whose top-face centre lies
+    within this of it (`nbv.select.exclude_failed`; the robot knows where its magnet failed;
+    a brick under another that no frame read otherwise fails the same pick cycle after
+    cycle). Off by default: on the one development pile it was tried on (Table 4.2 case 1,
+    run 0, System 1) it picked one brick in 15 cycles where the loop without it picked two.
     """
 
     grid: GroundGrid
@@ -121,6 +127,7 @@ class EpisodeSpec(eqx.Module):
     track_slots: int | None = eqx.field(static=True, default=None)
     grasp: GraspSpec = GraspSpec()
     cover_margin: float | None = eqx.field(static=True, default=0.1)
+    aim_memory: float | None = eqx.field(static=True, default=None)
 
 
 def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:
@@ -140,7 +147,8 @@ class AgentState(eqx.Module):
     (the base positions it has looked from: the start and every pose a drive reached, and the
     views a drive could not reach; the frontier baseline's views avoid them, see `plan`; None:
     not kept); `tracks` (the belief's `nbv.tracks.Tracks` with a perceiver, of which `belief`
-    is the confirmed part; None with the oracle, whose `belief` slots are the bricks).
+    is the confirmed part; None with the oracle, whose `belief` slots are the bricks);
+    `failed_aims` (where failed picks aimed, `EpisodeSpec.aim_memory`; None: not kept).
     """
 
     sim: SimState
@@ -152,6 +160,7 @@ class AgentState(eqx.Module):
     obstacles: Bool[Array, "H W"]
     visited: FailureMemory | None = None
     tracks: Tracks | None = None
+    failed_aims: FailureMemory | None = None
 
 
 class CycleRecord(eqx.Module):
@@ -223,8 +232,20 @@ def init_agent(
     # The start, then up to two entries a cycle (where it stood, and a view it could not
     # reach): the ring buffer forgets only past the budget.
     visited = FailureMemory.empty(2 * spec.cycles + 1, pose.dtype).add(pose[:2], jnp.bool_(True))
+    failed_aims = (
+        None if spec.aim_memory is None else FailureMemory.empty(spec.failure_capacity, pose.dtype)
+    )
     return AgentState(
-        sim, pose, belief, failures, jnp.zeros(n, bool), present, obstacles, visited, tracks
+        sim,
+        pose,
+        belief,
+        failures,
+        jnp.zeros(n, bool),
+        present,
+        obstacles,
+        visited,
+        tracks,
+        failed_aims,
     )
 
 

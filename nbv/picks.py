@@ -18,7 +18,7 @@ from nbv import status
 from nbv.agent import AgentState, EpisodeSpec, scan_obstacles, true_height
 from nbv.grasp import Grasp, grasp
 from nbv.mapview import MapView
-from nbv.select import choose_brick
+from nbv.select import choose_brick, exclude_failed
 from nbv.sensing import sensor_world
 from nbv.tracks import remove_track, tracks_belief
 from nbv.utility import BrickBelief, brick_reachable
@@ -59,7 +59,9 @@ def pick_brick(
     """Pick the highest believed reachable brick (`choose_brick`) on its believed pose, re-settle
     the pile and count the falls. With the robot's map `view` (and `spec.cover_margin` not
     None), a brick under something the map shows above its top face is passed over while
-    another is in reach (`choose_brick`).
+    another is in reach (`choose_brick`). A failed pick's aim is remembered until a pick
+    succeeds (`spec.aim_memory`), and the belief leaves out the bricks there
+    (`nbv.select.exclude_failed`).
 
     The magnet aims at the believed top-face centre and lifts the true brick it meets there
     when it lands within `spec.grasp`'s tolerances (`nbv.grasp.grasp`); otherwise the pick
@@ -104,6 +106,13 @@ def pick_brick(
         belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
     picked = state.picked | (jnp.arange(n) == index)
     failures = state.failures.add(state.pose[:2], ~success)
+    failed_aims = state.failed_aims
+    if failed_aims is not None:
+        # remembered until a pick succeeds: the pile has changed, and the brick across a
+        # failed one may be the one just lifted
+        failed_aims = failed_aims.add(g.aim[:2], choice.valid & ~success)
+        failed_aims = eqx.tree_at(lambda f: f.valid, failed_aims, failed_aims.valid & ~success)
+        belief = exclude_failed(belief, failed_aims, spec.aim_memory)
     # The pile changed: the laser scans it again from where the base stands.
     obstacles = scan_obstacles(
         state.obstacles, true_height(model, result.state, spec.grid), state.pose, spec
@@ -118,6 +127,7 @@ def pick_brick(
         obstacles,
         state.visited,
         tracks,
+        failed_aims,
     )
     code = jnp.where(choice.valid & ~success, status.NO_REACHABLE_BRICK, choice.status)
     # what leaves the map with the lifted brick: its box as the robot believed it

@@ -19,9 +19,23 @@ from nbv.grasp import top_face
 from nbv.grid import nearest
 from nbv.mapview import MapView
 from nbv.robot import RobotSpec
-from nbv.utility import FACTORS, BrickBelief, Utility, brick_reachable, covered_bricks
+from nbv.utility import (
+    FACTORS,
+    BrickBelief,
+    FailureMemory,
+    Utility,
+    brick_reachable,
+    covered_bricks,
+)
 
-__all__ = ["BrickChoice", "Selection", "choose_brick", "select_nbv", "select_random"]
+__all__ = [
+    "BrickChoice",
+    "Selection",
+    "choose_brick",
+    "exclude_failed",
+    "select_nbv",
+    "select_random",
+]
 
 _FAILURE = FACTORS.index("failure")
 
@@ -122,3 +136,21 @@ def choose_brick(
     index = jnp.argmax(jnp.where(pool, bricks.position[:, 2], -jnp.inf))
     code = jnp.where(any_ok, status.OK, status.NO_REACHABLE_BRICK).astype(jnp.int32)
     return BrickChoice(jnp.where(any_ok, index, -1).astype(jnp.int32), any_ok, code)
+
+
+def exclude_failed(
+    bricks: BrickBelief, failed_aims: FailureMemory | None, radius: float | Array = 0.1
+) -> BrickBelief:
+    """`bricks` without those whose top-face centre (their centre without rotations and
+    extents) lies within `radius` (m, horizontally) of a failed pick's aim in `failed_aims`:
+    the robot knows where its magnet failed, and a brick there (under another that no frame
+    read, say) would fail again. Unchanged when `failed_aims` is None."""
+    if failed_aims is None:
+        return bricks
+    if bricks.rotation is not None and bricks.extents is not None:
+        xy = top_face(bricks.position, bricks.rotation, bricks.extents)[0][:, :2]
+    else:
+        xy = bricks.position[:, :2]
+    d = xy[:, None, :] - failed_aims.position[None, :, :].astype(xy.dtype)
+    near = (jnp.sum(d * d, -1) < jnp.asarray(radius) ** 2) & failed_aims.valid[None, :]
+    return eqx.tree_at(lambda b: b.valid, bricks, bricks.valid & ~jnp.any(near, axis=1))

@@ -24,6 +24,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from nbv.perceivers import SensorWorld
 from nbv.robot import camera_pose, intrinsics
+from nbv.select import exclude_failed
 from nbv.tracks import tracks_belief, update_tracks
 from nbv.utility import BrickBelief
 from scenes import quat_to_matrix
@@ -129,8 +130,14 @@ def see(
     (``perceiver=None``), from `frame`'s object ids (`see_bricks`)."""
     if spec.perceiver is None:
         belief = see_bricks(model, state.belief, state.sim, frame, spec)
-        return eqx.tree_at(lambda s_: s_.belief, state, belief)
-    return perceive_bricks(model, state, key, spec)
+        state = eqx.tree_at(lambda s_: s_.belief, state, belief)
+    else:
+        state = perceive_bricks(model, state, key, spec)
+    if state.failed_aims is None:
+        return state
+    # where a pick failed since the last that succeeded, nothing is believed pickable
+    belief = exclude_failed(state.belief, state.failed_aims, spec.aim_memory)
+    return eqx.tree_at(lambda s_: s_.belief, state, belief)
 
 
 def phantoms(model: SceneModel, state: AgentState, spec: EpisodeSpec) -> Int[Array, ""]:

@@ -225,3 +225,27 @@ def test_choose_brick_passes_over_a_brick_the_map_shows_something_across(x64):
     # every brick in reach under something: the highest of them, as for covered bricks
     alone = with_valid(bricks, [True, False])
     assert int(CHOOSE(pose, alone, ROBOT, view).index) == 0
+
+
+def test_the_belief_leaves_out_bricks_where_a_pick_failed(x64):
+    from nbv.select import exclude_failed
+    from nbv.utility import FailureMemory
+
+    pose = jnp.asarray([0.0, 0.0, 0.0])
+    x, y = _ahead(pose, 0.6)
+    bricks = flat_bricks([(x, y, 0.5, 0.0, GREEN), (x - 0.1, y + 0.4, 0.1, 0.0, GREEN)])
+    empty = FailureMemory.empty(4, jnp.float64)
+
+    def valid(failed):
+        return np.asarray(jax.jit(exclude_failed)(bricks, failed).valid).tolist()
+
+    assert valid(empty) == [True, True]
+    # a pick aimed at brick 0's top face (5 cm off its centre) failed: brick 0 is left out,
+    # and the pick rule takes brick 1
+    failed = empty.add(jnp.asarray([x + 0.05, y]), jnp.asarray(True))
+    assert valid(failed) == [False, True]
+    assert int(CHOOSE(pose, exclude_failed(bricks, failed), ROBOT).index) == 1
+    # a failure elsewhere, or one not recorded, changes nothing; none kept: unchanged
+    assert valid(empty.add(jnp.asarray([x + 0.3, y - 0.3]), jnp.asarray(True))) == [True, True]
+    assert valid(empty.add(jnp.asarray([x, y]), jnp.asarray(False))) == [True, True]
+    assert exclude_failed(bricks, None) is bricks
