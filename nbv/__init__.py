@@ -8,7 +8,9 @@
   (`information_gain`, `frontier_gain`, `manipulability`, `pick_order`, `travel_score`,
   `failure_penalty`), combined by product or weighted sum;
 - selection: `select_nbv`, `select_random`, `choose_brick` (the highest reachable brick that no
-  known brick rests on: `covered_bricks`); status codes in `nbv.status`;
+  known brick rests on, `covered_bricks`, nor the map shows something across),
+  `exclude_failed` (the belief without the bricks where picks failed); status codes in
+  `nbv.status`;
 - metrics: `nbv.metrics` (bricks %, map coverage %, falls, collisions); ground truth:
   `box_top_heights`;
 - the robot: `RobotSpec`, `camera_pose`; its base's planar laser scanner: `LaserSpec`,
@@ -81,7 +83,14 @@ from nbv.perceivers import (
 )
 from nbv.planning import AbstractPlanner, FrontierPlanner, RandomPlanner, UtilityPlanner
 from nbv.robot import RobotSpec, arm_base, camera_pose, intrinsics
-from nbv.select import BrickChoice, Selection, choose_brick, select_nbv, select_random
+from nbv.select import (
+    BrickChoice,
+    Selection,
+    choose_brick,
+    exclude_failed,
+    select_nbv,
+    select_random,
+)
 from nbv.tracks import Tracks, TrackSpec, remove_track, update_tracks
 from nbv.truth import box_top_heights
 from nbv.utility import (
@@ -167,6 +176,7 @@ __all__ = [
     "camera_pose",
     "cell_centres",
     "choose_brick",
+    "exclude_failed",
     "combine",
     "contour_reference",
     "covered_bricks",
