@@ -95,8 +95,7 @@ class EpisodeSpec(eqx.Module):
     until a pick succeeds, and the belief leaves out the bricks whose top-face centre lies
     within this of it (`nbv.select.exclude_failed`; the robot knows where its magnet failed;
     a brick under another that no frame read otherwise fails the same pick cycle after
-    cycle). Off by default: on the one development pile it was tried on (Table 4.2 case 1,
-    run 0, System 1) it picked one brick in 15 cycles where the loop without it picked two.
+    cycle).
     """
 
     grid: GroundGrid

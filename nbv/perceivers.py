@@ -377,8 +377,7 @@ class System1Perceiver(AbstractPerceiver):
         T = camera.T_world_cam.astype(dtype)
         face, R_cam = s.centre, s.frames.axes  # R_cam (C, 3, 3): x longer edge, z inward
         if self.edges:
-            ok, face, R_cam = self._edge_checks(s, ok, depth, camera, config)
-            ok = ok & ~out.degraded
+            ok, face, R_cam = self._edge_checks(s, ok, out.degraded, depth, camera, config)
         # into the brick is away from the camera along the ray to the face, not along the
         # optical axis (System 1's `orient_towards`): a face seen obliquely near the image's
         # edge can have its normal across the optical axis; a half turn about y fixes it
@@ -411,12 +410,12 @@ class System1Perceiver(AbstractPerceiver):
             valid=ok,
         )
 
-    def _edge_checks(self, s, ok, depth, camera: Camera, config: System1Config):
-        """The edge tests of the class docstring: which surfaces stay detections, and their
-        face centres (camera frame; partial surfaces placed from their end)."""
+    def _edge_checks(self, s, ok, degraded, depth, camera: Camera, config: System1Config):
+        """The edge tests of the class docstring: which surfaces stay detections, their face
+        centres and frames (camera frame; partial surfaces placed from their end)."""
         dtype = s.centre.dtype
         h, w = depth.shape
-        K = camera.K.astype(dtype)
+        T = camera.T_world_cam.astype(dtype)
         mean, axes, lo, hi = s.frames.mean, s.frames.axes, s.lower, s.upper
         n = self.edge_samples
         t = (jnp.arange(n, dtype=dtype) + 0.5) / n  # along a side, its ends left out
@@ -427,10 +426,8 @@ class System1Perceiver(AbstractPerceiver):
             those inside the image with a return."""
             p = mean[:, None, :] + axes[:, None, :, 0] * ux[..., None]
             p = p + axes[:, None, :, 1] * uy[..., None]
-            z = p[..., 2]
-            zs = jnp.where(z > 1e-6, z, 1.0)
-            u = K[0, 0] * p[..., 0] / zs + K[0, 2]
-            v = K[1, 1] * p[..., 1] / zs + K[1, 2]
+            uv, z = project(p @ T[:3, :3].T + T[:3, 3][None, None, :], camera)
+            u, v = uv[..., 0], uv[..., 1]
             inside = (z > 1e-6) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
             ui = jnp.clip(jnp.round(u), 0, w - 1).astype(jnp.int32)
             vi = jnp.clip(jnp.round(v), 0, h - 1).astype(jnp.int32)
@@ -458,17 +455,16 @@ class System1Perceiver(AbstractPerceiver):
                 ends.append(through >= self.min_through)
         end = jnp.stack(ends, 1)  # (C, 4): +x, -x, +y, -y
         # which side faces down in the world (where the ground or a brick below meets it)
-        Rw = camera.T_world_cam[:3, :3].astype(dtype)
         out_dirs = jnp.stack([axes[:, :, 0], -axes[:, :, 0], axes[:, :, 1], -axes[:, :, 1]], 1)
-        down_z = jnp.einsum("j,cfj->cf", Rw[2], out_dirs)
+        down_z = jnp.einsum("j,cfj->cf", T[2, :3], out_dirs)
         down = jnp.argmin(down_z, axis=1)
         excused = (jnp.arange(4)[None, :] == down[:, None]) & (down_z < -0.5)
         dims = jnp.asarray(config.dims, dtype)
-        square = s.depth > jnp.max(dims) - 1e-6 * jnp.max(dims)  # the end face, length behind
-        # a square end face when the class has one (every brick here: 0.2 x 0.2 ends)
-        square = square & (jnp.max(dims) > jnp.min(dims))
-        square_ok = jnp.all(end | excused, axis=1)
-        keep = ok & (~(s.is_rectangle & square) | square_ok)
+        # the matched face is the end face (the brick's length behind it), of a class that has
+        # one (every brick here: 0.2 x 0.2 ends)
+        behind_longest = s.depth > jnp.max(dims) * (1 - 1e-6)
+        end_face = behind_longest & (jnp.max(dims) > jnp.min(dims))
+        keep = ok & (~(s.is_rectangle & end_face) | jnp.all(end | excused, axis=1))
 
         # partial surfaces: placed from their one end along the short axis
         k = s.short_axis
@@ -492,8 +488,7 @@ class System1Perceiver(AbstractPerceiver):
         hidden_ok = through <= self.max_hidden_through * jnp.maximum(seen, 1e-6)
         # only long faces are placed (a piece of an end face is too little to place a brick
         # its length behind), and only from a visible run at least the face's short edge
-        long_face = s.depth < jnp.max(dims) - 1e-6 * jnp.max(dims)
-        placed = s.partial & s.valid & (plus ^ minus) & hidden_ok & long_face
+        placed = s.partial & s.valid & ~degraded & (plus ^ minus) & hidden_ok & ~behind_longest
         placed = placed & (hi_k - lo_k >= jnp.min(dims) * (1 - config.rect_tolerance))
         off = jnp.where(
             (k == 0)[:, None],

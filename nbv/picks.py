@@ -71,10 +71,7 @@ def pick_brick(
     robot = spec.robot
     sim = state.sim
     belief = state.belief
-    if spec.cover_margin is None:
-        view = None
-    margin = 0.1 if spec.cover_margin is None else spec.cover_margin
-    choice = choose_brick(state.pose, belief, robot, view, margin)
+    choice = choose_brick(state.pose, belief, robot, view, spec.cover_margin)
     b = jnp.maximum(choice.index, 0)
     world = sensor_world(model, sim)
     reach = brick_reachable(state.pose, BrickBelief(world.position, world.present), robot)

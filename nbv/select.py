@@ -31,6 +31,7 @@ from nbv.utility import (
 __all__ = [
     "BrickChoice",
     "Selection",
+    "aim_points",
     "choose_brick",
     "exclude_failed",
     "select_nbv",
@@ -105,21 +106,29 @@ def select_random(key: Array, candidates: Candidates, current: Float[Array, "3"]
     return _selection(index, candidates, current, jnp.zeros(()), any_valid, code)
 
 
+def aim_points(bricks: BrickBelief) -> Float[Array, "B 3"]:
+    """Where the magnet lands on each believed brick: its top-face centre (`nbv.grasp
+    .top_face`), or its centre when the belief holds no rotations and extents."""
+    if bricks.rotation is None or bricks.extents is None:
+        return bricks.position
+    return top_face(bricks.position, bricks.rotation, bricks.extents)[0]
+
+
 def choose_brick(
     pose: Float[Array, "3"],
     bricks: BrickBelief,
     robot: RobotSpec,
     view: MapView | None = None,
-    cover_margin: float | Array = 0.1,
+    cover_margin: float | Array | None = 0.1,
 ) -> BrickChoice:
     """The highest known brick within reach of base `pose` (the pick-order rule of Fig. 4.3c)
     that no known brick rests on; the highest covered one only if every brick in reach is
     covered (`nbv.utility.covered_bricks`; without footprints in `bricks`, none is).
 
-    With a map `view` (and rotations and extents in `bricks`), a brick is covered too where
-    the map's top surface at its believed top-face centre, where the magnet lands, lies more
-    than `cover_margin` (m) above that face: something the map holds, known as a brick or not,
-    lies across it (the magnet would meet that first).
+    With a map `view` and a `cover_margin` (m; None: no map test), a brick is covered too
+    where the map's top surface at its believed top-face centre (`aim_points`, where the
+    magnet lands) lies more than `cover_margin` above that face: something the map holds,
+    known as a brick or not, lies across it (the magnet would meet that first).
 
     Among the bricks one view reaches, the highest may still hold up one beyond the arm's
     reach: in Table 4.2's case 1 at thesis size, with the thesis' rule (no footprints), 58 of
@@ -127,10 +136,10 @@ def choose_brick(
     """
     ok = brick_reachable(pose, bricks, robot)
     free = ok & ~covered_bricks(bricks)
-    if view is not None and bricks.rotation is not None and bricks.extents is not None:
-        top, _, _ = top_face(bricks.position, bricks.rotation, bricks.extents)
-        mapped = jax.vmap(lambda xy: nearest(view.grid, view.height, xy))(top[:, :2])
-        free = free & ~(mapped > top[:, 2] + cover_margin)
+    if view is not None and cover_margin is not None:
+        aim = aim_points(bricks)
+        mapped = jax.vmap(lambda xy: nearest(view.grid, view.height, xy))(aim[:, :2])
+        free = free & ~(mapped > aim[:, 2] + cover_margin)
     any_ok = jnp.any(ok)
     pool = jnp.where(jnp.any(free), free, ok)
     index = jnp.argmax(jnp.where(pool, bricks.position[:, 2], -jnp.inf))
@@ -141,16 +150,13 @@ def choose_brick(
 def exclude_failed(
     bricks: BrickBelief, failed_aims: FailureMemory | None, radius: float | Array = 0.1
 ) -> BrickBelief:
-    """`bricks` without those whose top-face centre (their centre without rotations and
-    extents) lies within `radius` (m, horizontally) of a failed pick's aim in `failed_aims`:
-    the robot knows where its magnet failed, and a brick there (under another that no frame
-    read, say) would fail again. Unchanged when `failed_aims` is None."""
+    """`bricks` without those whose top-face centre (`aim_points`) lies within `radius` (m,
+    horizontally) of a failed pick's aim in `failed_aims`: the robot knows where its magnet
+    failed, and a brick there (under another that no frame read, say) would fail again.
+    Unchanged when `failed_aims` is None."""
     if failed_aims is None:
         return bricks
-    if bricks.rotation is not None and bricks.extents is not None:
-        xy = top_face(bricks.position, bricks.rotation, bricks.extents)[0][:, :2]
-    else:
-        xy = bricks.position[:, :2]
+    xy = aim_points(bricks)[:, :2]
     d = xy[:, None, :] - failed_aims.position[None, :, :].astype(xy.dtype)
     near = (jnp.sum(d * d, -1) < jnp.asarray(radius) ** 2) & failed_aims.valid[None, :]
     return eqx.tree_at(lambda b: b.valid, bricks, bricks.valid & ~jnp.any(near, axis=1))

@@ -36,6 +36,29 @@ def _scene(bricks):
     return m, q, world
 
 
+def _red_box(size, centre, yaw):
+    """One static red box; the model, its rest pose and its `SensorWorld`."""
+    m = build_scene([primitive("box", size, (1, 0, 0, 1), centre, _qz(yaw))])
+    q = m.qpos0()
+    world = SensorWorld(
+        object_positions(m, q), quat_to_matrix(object_quaternions(m, q)), m.extents,
+        jnp.ones(1, bool),
+    )
+    return m, q, world
+
+
+def _red_system1(dims):
+    """System 1 for one red class of `dims`, the distance limit at 3 m, small faces kept."""
+    import dataclasses
+
+    from nbv.perceivers import BrickClass, System1Perceiver
+
+    return System1Perceiver(
+        classes=(BrickClass(dims, 340.0, 20.0),),
+        config=dataclasses.replace(System1Perceiver().config, z_limit=3.0, min_surface_points=20),
+    )
+
+
 def _camera(target, height=480, width=640, eye=EYE):
     return realsense_d435(height=height, width=width, T_world_cam=look_at(eye, target))
 
@@ -270,24 +293,15 @@ def test_system1_perceiver_finds_bricks_from_depth_alone():
 def test_system1_perceiver_rejects_a_reading_below_the_ground():
     import dataclasses
 
-    from nbv.perceivers import BrickClass, System1Perceiver
+    from nbv.perceivers import BrickClass
 
     # a 0.2 m red cube on the ground, seen from above: its square top matches the end face
     # of a 1.2 m brick class, read as a brick standing upright with its centre 0.6 m under
     # that face, 0.4 m under the ground; the robot knows it stands on the ground
-    m = build_scene([primitive("box", (0.2, 0.2, 0.2), (1, 0, 0, 1), (1.6, 0.0, 0.1), _qz(0.3))])
-    q = m.qpos0()
-    world = SensorWorld(
-        object_positions(m, q), quat_to_matrix(object_quaternions(m, q)), m.extents,
-        jnp.ones(1, bool),
-    )
+    m, q, world = _red_box((0.2, 0.2, 0.2), (1.6, 0.0, 0.1), 0.3)
     cam = realsense_d435(height=240, width=320, T_world_cam=look_at([0.9, 0.0, 1.0], [1.6, 0, 0]))
     frame = render(m, q, cam)
-    long_red = BrickClass((1.2, 0.2, 0.2), 340.0, 20.0)
-    p = System1Perceiver(
-        classes=(long_red,),
-        config=dataclasses.replace(System1Perceiver().config, z_limit=3.0, min_surface_points=20),
-    )
+    p = _red_system1((1.2, 0.2, 0.2))
     naive = jax.jit(dataclasses.replace(p, ground_z=None).perceive)(
         frame, cam, world, jax.random.key(0)
     )
@@ -338,26 +352,15 @@ def test_system2_perceiver_boxes_bricks_apart_on_the_ground():
 def test_system1_perceiver_places_a_long_brick_that_runs_out_of_the_image():
     import dataclasses
 
-    from nbv.perceivers import BrickClass, System1Perceiver
-
     # a 1.2 m red brick on the ground, seen from 0.9 m: its far end runs out of the image's
     # left edge, so no face of it passes the rectangle test; its near end shows where it ends
-    m = build_scene([primitive("box", (1.2, 0.2, 0.2), (1, 0, 0, 1), (0.0, 0.0, 0.1), _qz(0.0))])
-    q = m.qpos0()
-    world = SensorWorld(
-        object_positions(m, q), quat_to_matrix(object_quaternions(m, q)), m.extents,
-        jnp.ones(1, bool),
-    )
+    m, q, world = _red_box((1.2, 0.2, 0.2), (0.0, 0.0, 0.1), 0.0)
     cam = realsense_d435(
         height=240, width=320, T_world_cam=look_at([0.0, -0.9, 0.6], [0.4, 0.0, 0.1])
     )
     frame = render(m, q, cam)
     assert (np.asarray(frame.object)[:, 0] == 0).any()  # the brick reaches the image's edge
-    red = BrickClass((1.2, 0.2, 0.2), 340.0, 20.0)
-    p = System1Perceiver(
-        classes=(red,),
-        config=dataclasses.replace(System1Perceiver().config, z_limit=3.0, min_surface_points=20),
-    )
+    p = _red_system1((1.2, 0.2, 0.2))
     plain = jax.jit(dataclasses.replace(p, edges=False).perceive)(
         frame, cam, world, jax.random.key(0)
     )
