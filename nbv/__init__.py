@@ -9,7 +9,8 @@
   `failure_penalty`), combined by product or weighted sum;
 - selection: `select_nbv`, `select_random`, `choose_brick` (the highest reachable brick that no
   known brick rests on, `covered_bricks`, nor the map shows something across),
-  `exclude_failed` (the belief without the bricks where picks failed); status codes in
+  `aim_points` (where the magnet lands), `exclude_failed` (the belief without the bricks
+  where picks failed); status codes in
   `nbv.status`;
 - metrics: `nbv.metrics` (bricks %, map coverage %, falls, collisions); ground truth:
   `box_top_heights`;
@@ -86,6 +87,7 @@ from nbv.robot import RobotSpec, arm_base, camera_pose, intrinsics
 from nbv.select import (
     BrickChoice,
     Selection,
+    aim_points,
     choose_brick,
     exclude_failed,
     select_nbv,
@@ -176,6 +178,7 @@ __all__ = [
     "camera_pose",
     "cell_centres",
     "choose_brick",
+    "aim_points",
     "exclude_failed",
     "combine",
     "contour_reference",
