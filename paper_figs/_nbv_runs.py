@@ -68,6 +68,7 @@ PERCEIVER_NAMES = {
     "system1": "System 1 perceiver",
     "tag": "tag perceiver (AR tags modelled)",
     "oracle": "object-id oracle (upper bound, no sensor)",
+    "system1_noedges": "System 1 perceiver without its edge tests (ablation)",
 }
 MAIN_PERCEIVER = "system1"
 DEV_RUNS = range(0, 5)  # tuned on
@@ -115,14 +116,19 @@ def case_model(k: int, quick: bool):
 
 
 def make_perceiver(name: str, quick: bool):
-    """The perceiver of a name of `PERCEIVERS` (None for the oracle)."""
+    """The perceiver of a name of `PERCEIVER_NAMES` (None for the oracle): `PERCEIVERS`, and
+    ``"system1_noedges"``, System 1 without its edge tests (`System1Perceiver.edges` off; the
+    ablation of the thesis-size runs, not in the quick tables)."""
+    classes = THESIS_CLASSES[:1] if quick else THESIS_CLASSES
     if name == "system1":
-        return System1Perceiver(classes=THESIS_CLASSES[:1] if quick else THESIS_CLASSES)
+        return System1Perceiver(classes=classes)
+    if name == "system1_noedges":
+        return System1Perceiver(classes=classes, edges=False)
     if name == "tag":
         return TagPerceiver()
     if name == "oracle":
         return None
-    raise ValueError(f"perceiver must be one of {PERCEIVERS}, got {name!r}")
+    raise ValueError(f"perceiver must be one of {tuple(PERCEIVER_NAMES)}, got {name!r}")
 
 
 def episode_spec(quick: bool, perceiver: str = MAIN_PERCEIVER) -> EpisodeSpec:
