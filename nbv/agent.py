@@ -174,7 +174,8 @@ class CycleRecord(eqx.Module):
     believed brick); `pick_offset` (m, the aim's horizontal distance from the met top face's
     centre, or from the nearest true one when none was met: the pose error at the pick, see
     `nbv.grasp`); `phantoms` (believed bricks with no present true brick within the tracking
-    gate after the cycle: false positives of the belief).
+    gate after the cycle: false positives of the belief); `lifted_early` (the pick lifted a
+    brick the magnet met above the aimed one, `nbv.grasp.Grasp.early`).
     """
 
     pose: Float[Array, "3"]
@@ -192,6 +193,7 @@ class CycleRecord(eqx.Module):
     attempted: Bool[Array, ""]
     pick_offset: Float[Array, ""]
     phantoms: Int[Array, ""]
+    lifted_early: Bool[Array, ""]
 
 
 class EpisodeResult(NamedTuple):

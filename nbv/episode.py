@@ -60,7 +60,9 @@ reach (`EpisodeSpec.pick_uncovered`, on by default; the pick order values only t
 while some view reaches one, `utility.covered_bricks`). With ``pick_uncovered=False`` it picks
 as the thesis did, the highest brick in reach. The magnet aims at the believed top face and
 lifts the true brick it meets there only within `EpisodeSpec.grasp`'s tolerances (centre
-offset, tilt, height; `nbv.grasp`); otherwise the pick fails and the brick stays. A believed
+offset, tilt, height; `nbv.grasp`); otherwise the pick fails and the brick stays. A brick lying
+on the believed one is met first and lifted when the magnet lands near its centre; the robot
+senses the early contact and keeps the believed brick. A believed
 brick under something the map (the method's own, from the last cycle) shows above its top face
 is passed over while another is in reach (`EpisodeSpec.cover_margin`). Either way the
 believed brick leaves the belief (seen again, it returns) and a failure is recorded for the
@@ -319,7 +321,7 @@ def cycle(ops: _Ops, carry: LoopCarry, weights: UtilityWeights, record: bool = F
     state, maps, observed, sensor_key = _look(ops, state, maps, carry.observed, carry.sensor_key)
     outcome = ops.pick(state, carry.view)
     state = outcome.state
-    maps = ops.forget(maps, outcome.box, outcome.success)
+    maps = ops.forget(maps, outcome.box, outcome.forget)
     state, maps, observed, sensor_key = _look(ops, state, maps, observed, sensor_key)
     view = ops.map_view(maps)
     bricks, covered, pile = ops.measure(state, view, ops.true_height(state.sim), observed)
@@ -342,6 +344,7 @@ def cycle(ops: _Ops, carry: LoopCarry, weights: UtilityWeights, record: bool = F
         attempted=outcome.attempted,
         pick_offset=outcome.grasp.offset,
         phantoms=ops.phantoms(state),
+        lifted_early=outcome.success & outcome.grasp.early,
     )
     nxt = LoopCarry(state, maps, view, covered_ever, pile_ever, observed, sensor_key, choice_key)
     return nxt, rec, (decided, cands, util)

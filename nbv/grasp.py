@@ -9,15 +9,19 @@ descends at that ``(x, y)`` until it meets a surface (a guarded move). Against t
   on each side, contains the vertical line at the aimed ``(x, y)`` (the line meets the face's
   plane there);
 - the pick succeeds when that face's brick is within the arm's reach (`nbv.utility
-  .brick_reachable` of its true centre), the contact lies within `height_tolerance` of the aimed
-  height (a guarded move that meets nothing near where it expects a brick, or meets one far
-  above, aborts), the aimed point is within `centre_tolerance` of that face's centre
-  (horizontally: a magnet far off the centre of mass lets the brick swing and drop) and the
-  face's tilt (the angle of its normal from the vertical) is at most `max_tilt`;
+  .brick_reachable` of its true centre), the contact lies between `height_tolerance` below the
+  aimed height and `approach_height` above it (the guarded move descends from a pre-grasp pose
+  `approach_height` above the aimed face: one that meets nothing near where it expects a brick
+  aborts, and a surface above the pre-grasp pose is met by the arm on its way there, a failed
+  pick), the aimed point is within `centre_tolerance` of that face's centre (horizontally: a
+  magnet far off the centre of mass lets the brick swing and drop) and the face's tilt (the
+  angle of its normal from the vertical) is at most `max_tilt`;
 - otherwise the pick fails and the scene is unchanged (the brick stays where it is).
 
-The lifted brick is the one that was met, which need not be the one the belief meant (a brick
-on top of the intended one is met first). All single-scene and pure; `vmap` over scenes.
+The lifted brick is the one that was met, which need not be the one the belief meant: a brick
+lying on the intended one is met first and, when the magnet lands near its centre, lifted. The
+robot knows when that happened (`Grasp.early`: contact more than `height_tolerance` above where
+it expected the face), not which brick it holds. All single-scene and pure; `vmap` over scenes.
 """
 
 from __future__ import annotations
@@ -31,11 +35,15 @@ __all__ = ["Grasp", "GraspSpec", "grasp", "top_face"]
 
 class GraspSpec(eqx.Module):
     """The magnet's tolerances (metres, radians; traced): `centre_tolerance` (0.1),
-    `height_tolerance` (0.1), `max_tilt` (0.35 rad, 20 degrees), `edge_margin` (0.03, the
-    magnet's radius: the line must meet the face this far inside its edges)."""
+    `height_tolerance` (0.1: how far below the aimed face the guarded move goes on, and how far
+    above it a contact still counts as the aimed face), `approach_height` (0.3: the pre-grasp
+    pose above the aimed face the guarded move starts from; a contact above the aimed face up
+    to this height is a brick met early), `max_tilt` (0.35 rad, 20 degrees), `edge_margin`
+    (0.03, the magnet's radius: the line must meet the face this far inside its edges)."""
 
     centre_tolerance: float | Array = 0.1
     height_tolerance: float | Array = 0.1
+    approach_height: float | Array = 0.3
     max_tilt: float | Array = 0.35
     edge_margin: float | Array = 0.03
 
@@ -46,7 +54,9 @@ class Grasp(eqx.Module):
     **Fields:** `brick` `int[]` (the true brick met, `-1` none); `success` `bool[]`; `aim`
     `float[3]` (the aimed top-face centre, world); `offset` `float[]` (m, horizontal distance
     from the aim to the met face's centre; to the nearest true top-face centre when none was
-    met: the pose error at the pick); `tilt` `float[]` (rad, of the met face, 0 if none).
+    met: the pose error at the pick); `tilt` `float[]` (rad, of the met face, 0 if none);
+    `early` `bool[]` (contact more than `height_tolerance` above the aimed face: something lay
+    on the believed brick; the robot senses this from where its guarded move stopped).
     """
 
     brick: Int[Array, ""]
@@ -54,6 +64,7 @@ class Grasp(eqx.Module):
     aim: Float[Array, "3"]
     offset: Float[Array, ""]
     tilt: Float[Array, ""]
+    early: Bool[Array, ""]
 
 
 def top_face(
@@ -117,10 +128,12 @@ def grasp(
     nearest = jnp.min(jnp.where(present, offset_all, jnp.inf))
     offset = jnp.where(any_met, offset_all[highest], jnp.where(jnp.any(present), nearest, 0.0))
     tilt = jnp.where(any_met, jnp.arccos(jnp.clip(nz[highest], -1.0, 1.0)), 0.0)
+    rise = z[highest] - aim[2]  # where the contact is, above the aimed face
     success = (
         any_met
         & reachable[highest]
-        & (jnp.abs(z[highest] - aim[2]) <= spec.height_tolerance)
+        & (rise >= -spec.height_tolerance)
+        & (rise <= spec.approach_height)
         & (offset <= spec.centre_tolerance)
         & (tilt <= spec.max_tilt)
     )
@@ -130,4 +143,5 @@ def grasp(
         aim=aim.astype(dtype),
         offset=offset.astype(dtype),
         tilt=tilt.astype(dtype),
+        early=any_met & (rise > spec.height_tolerance),
     )

@@ -40,7 +40,8 @@ class ObjectBox(NamedTuple):
 class PickOutcome(NamedTuple):
     """`pick_brick`'s result: the new `state`; `success`; the true `brick` lifted (-1 none);
     the pick `status`; `falls`; `ok` (the physics stayed healthy); the `box` that leaves the
-    map; the `grasp` against the truth; `attempted` (a believed brick was aimed at)."""
+    map; the `grasp` against the truth; `attempted` (a believed brick was aimed at); `forget`
+    (the `box` leaves the map: the aimed brick was lifted, not one met early above it)."""
 
     state: AgentState
     success: Bool[Array, ""]
@@ -51,6 +52,7 @@ class PickOutcome(NamedTuple):
     box: ObjectBox  # the lifted brick as believed, where it was grasped (unless `success`)
     grasp: Grasp
     attempted: Bool[Array, ""]
+    forget: Bool[Array, ""]
 
 
 def pick_brick(
@@ -66,7 +68,10 @@ def pick_brick(
     The magnet aims at the believed top-face centre and lifts the true brick it meets there
     when it lands within `spec.grasp`'s tolerances (`nbv.grasp.grasp`); otherwise the pick
     fails and the scene is unchanged. Either way the believed brick leaves the belief (a failed
-    one is seen again if it is there) and a failure is recorded where the base stands.
+    one is seen again if it is there) and a failure is recorded where the base stands, except
+    when the magnet met a brick early (`Grasp.early`, something lay on the believed one) and
+    lifted it: the robot then knows it holds another brick than the one it aimed at, keeps the
+    aimed one in its belief and leaves its map to the next frames (`PickOutcome.forget` off).
     """
     robot = spec.robot
     sim = state.sim
@@ -88,6 +93,8 @@ def pick_brick(
         spec.grasp,
     )
     success = g.success
+    # lifted what lay on the believed brick: that one is still there, under it
+    other = success & g.early
     index = jnp.where(success, g.brick, -1)
     result = pick(model, sim, index, steps=spec.pick_steps, threshold=spec.fall_threshold)
     falls = jnp.where(success, result.falls, 0)
@@ -95,11 +102,11 @@ def pick_brick(
     if state.tracks is None:
         # the oracle's slots are the bricks: the one aimed at and the one lifted leave
         slots = jnp.arange(n)
-        gone = (choice.valid & (slots == b)) | (slots == index)
+        gone = (choice.valid & ~other & (slots == b)) | (slots == index)
         belief = eqx.tree_at(lambda b_: b_.valid, belief, belief.valid & ~gone)
         tracks = None
     else:
-        tracks = remove_track(state.tracks, jnp.where(choice.valid, b, -1))
+        tracks = remove_track(state.tracks, jnp.where(choice.valid & ~other, b, -1))
         belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
     picked = state.picked | (jnp.arange(n) == index)
     failures = state.failures.add(state.pose[:2], ~success)
@@ -139,4 +146,5 @@ def pick_brick(
         box,
         g,
         choice.valid,
+        success & ~other,
     )

@@ -8,7 +8,8 @@ the pile's top surface the map has held within 5 cm) at the end of the budget.
 The robot knows bricks only through its perceiver (`PERCEIVERS`): the main rows are System 1's
 on the 480 x 640 depth frame; the tag perceiver (the thesis' AR tags, modelled) and the
 object-id oracle (an upper bound, no sensor) follow. Each pick aims at the believed pose and
-lifts a brick only where it lands on that brick's true top face (`nbv.grasp`): pick success is
+lifts a brick only where it lands on that brick's true top face (`nbv.grasp`; a brick lying on
+the aimed one is met first and lifted when the magnet lands near its centre): pick success is
 the share of aimed picks that lifted a brick. Every table is on the evaluation runs
 (`EVAL_RUNS`, never tuned on); the development runs (`DEV_RUNS`, on which the loop was tuned)
 follow for the main perceiver. Ours against each baseline is a paired difference over every
@@ -79,13 +80,15 @@ def _figure(res, out: Path) -> None:
     plt.close(fig)
 
 
-def pick_stats(r) -> tuple[int, int, float]:
-    """Aimed picks, successful ones, and the median aim offset (m) of the aimed picks."""
+def pick_stats(r) -> tuple[int, int, float, int]:
+    """Aimed picks, successful ones, the median aim offset (m) of the aimed picks, and the
+    successful ones that lifted a brick met above the aimed one (`nbv.grasp.Grasp.early`)."""
     attempted = np.asarray(r["attempted"], bool)
     lifted = np.asarray(r["picked"], bool) & attempted
     offsets = np.asarray(r["pick_offset"])[attempted]
     median = float(np.median(offsets)) if offsets.size else 0.0
-    return int(attempted.sum()), int(lifted.sum()), median
+    early = int((np.asarray(r["lifted_early"], bool) & lifted).sum())
+    return int(attempted.sum()), int(lifted.sum()), median, early
 
 
 def _rows(res, quick: bool, label: str, section: str) -> list[Row]:
@@ -99,14 +102,14 @@ def _rows(res, quick: bool, label: str, section: str) -> list[Row]:
             note = f"{label}; {runs} run(s) x {s['cycles']} cycles; {kind}"
             collisions = int(np.asarray(r["collision"]).any(axis=0).sum())
             falls = np.asarray(r["falls"]).sum(0)
-            aimed, lifted, offset = pick_stats(r)
+            aimed, lifted, offset, early = pick_stats(r)
             phantoms = int(np.asarray(r["phantoms"])[-1].sum())
             thesis_b, thesis_m = THESIS[k][method]
             extra = (
-                f"{note}; picks lifted {lifted}/{aimed} aimed (median aim offset "
-                f"{1000 * offset:.0f} mm); falls per run max {int(falls.max())} (total "
-                f"{int(falls.sum())}); runs with a collision: {collisions}/{runs}; phantom "
-                f"bricks believed at the end: {phantoms}"
+                f"{note}; picks lifted {lifted}/{aimed} aimed ({early} a brick met above the "
+                f"aimed one; median aim offset {1000 * offset:.0f} mm); falls per run max "
+                f"{int(falls.max())} (total {int(falls.sum())}); runs with a collision: "
+                f"{collisions}/{runs}; phantom bricks believed at the end: {phantoms}"
             )
             rows.append(
                 Row(

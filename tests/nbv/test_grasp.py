@@ -98,11 +98,26 @@ def test_the_magnet_meets_the_brick_lying_on_the_intended_one_first():
     # brick 0 on the ground, brick 1 across it on top (turned 90 degrees)
     world = scene(([0.0, 0.0, 0.1], [0.0, 0.0, 0.0]), ([0.0, 0.0, 0.3], [0.0, 0.0, np.pi / 2]))
     g = attempt(world[0][0], world[1][0], world)  # aimed at the lower brick's pose
-    assert int(g.brick) == 1  # but lands on the upper one
-    assert not bool(g.success)  # 0.2 m above where it expected a face: aborted
-    # without the upper brick the lower one is lifted
+    assert int(g.brick) == 1  # but lands on the upper one, at its centre:
+    assert bool(g.success) and bool(g.early)  # lifted, and the robot knows it met it early
+    # the upper brick off to the side: met 0.25 m from its centre, it would swing and drop
+    world = scene(([0.0, 0.0, 0.1], [0.0, 0.0, 0.0]), ([0.0, 0.25, 0.3], [0.0, 0.0, np.pi / 2]))
+    g = attempt(world[0][0], world[1][0], world)
+    assert int(g.brick) == 1 and bool(g.early) and not bool(g.success)
+    # without the upper brick the lower one is lifted, met where expected
     g = attempt(world[0][0], world[1][0], world, present=[True, False])
-    assert bool(g.success) and int(g.brick) == 0
+    assert bool(g.success) and int(g.brick) == 0 and not bool(g.early)
+
+
+def test_a_surface_above_the_pre_grasp_pose_is_a_failed_pick():
+    flat = scene(([0.0, 0.0, 0.5], [0.0, 0.0, 0.0]))  # top face at 0.6 m
+    # the belief puts the face at 0.25 m: 0.35 m under the true one, past the 0.3 m approach
+    assert not bool(attempt([0.0, 0.0, 0.15], flat[1][0], flat).success)
+    # 0.25 m under it: met early on the approach, near its centre, lifted
+    g = attempt([0.0, 0.0, 0.25], flat[1][0], flat)
+    assert bool(g.success) and bool(g.early)
+    spec = GraspSpec(approach_height=0.2)
+    assert not bool(attempt([0.0, 0.0, 0.25], flat[1][0], flat, spec=spec).success)
 
 
 def test_no_attempt_lifts_nothing_and_vmaps():

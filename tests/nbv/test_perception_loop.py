@@ -90,6 +90,7 @@ def test_a_pick_lands_where_the_belief_says(model_and_sim):
     assert bool(good.success) and int(good.brick) == 0 and bool(good.attempted)
     assert bool(good.state.sim.removed[0])
     assert not bool(good.state.tracks.alive[slot]) and bool(good.state.picked[0])
+    assert bool(good.forget) and not bool(good.grasp.early)  # its box leaves the map
     # the same belief 0.2 m off along the brick: the magnet lands off centre and lifts nothing
     moved = state.tracks.position.at[slot].add(jnp.asarray([0.2, 0.0, 0.0]))
     tracks = eqx.tree_at(lambda t: t.position, state.tracks, moved)
@@ -108,3 +109,26 @@ def test_a_pick_lands_where_the_belief_says(model_and_sim):
         atol=1e-3,
     )
     assert not bool(bad.state.tracks.alive[slot])  # a failed pick forgets the brick
+
+
+def test_a_brick_met_early_is_lifted_and_the_believed_one_kept(model_and_sim):
+    # the belief puts brick 0's top face 0.25 m under the true one (as under a brick lying on
+    # it): the guarded move meets the true face early, near its centre, and lifts it; the
+    # robot knows it holds another brick than it aimed at, so it keeps the believed one and
+    # leaves its map alone
+    model, sim = model_and_sim
+    spec = spec_for(TagPerceiver())
+    pose = jnp.asarray([0.0, -0.9, np.pi / 2])
+    state = init_agent(model, sim, pose, spec)
+    state = perceive_bricks(model, state, jax.random.PRNGKey(0), spec)
+    slot = int(np.flatnonzero(near(state.belief, BRICKS[0]))[0])
+    low = state.tracks.position.at[slot].add(jnp.asarray([0.0, 0.0, -0.25]))
+    tracks = eqx.tree_at(lambda t: t.position, state.tracks, low)
+    state = eqx.tree_at(
+        lambda s: (s.tracks, s.belief),
+        state,
+        (tracks, tracks_belief(tracks, spec.tracking, spec.pick_uncovered)),
+    )
+    out = jax.jit(lambda st: pick_brick(model, st, spec))(state)
+    assert bool(out.success) and int(out.brick) == 0 and bool(out.grasp.early)
+    assert bool(out.state.tracks.alive[slot]) and not bool(out.forget)
