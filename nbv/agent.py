@@ -95,7 +95,9 @@ class EpisodeSpec(eqx.Module):
     until a pick succeeds, and the belief leaves out the bricks whose top-face centre lies
     within this of it (`nbv.select.exclude_failed`; the robot knows where its magnet failed;
     a brick under another that no frame read otherwise fails the same pick cycle after
-    cycle).
+    cycle); `predict_grasp` (static, default False: off): a brick is picked only where the
+    magnet aimed at it is predicted to lift one with the believed boxes as the world
+    (`nbv.select.choose_brick`'s `predict`, with `grasp`'s tolerances).
     """
 
     grid: GroundGrid
@@ -127,6 +129,7 @@ class EpisodeSpec(eqx.Module):
     grasp: GraspSpec = GraspSpec()
     cover_margin: float | None = eqx.field(static=True, default=0.1)
     aim_memory: float | None = eqx.field(static=True, default=None)
+    predict_grasp: bool = eqx.field(static=True, default=False)
 
 
 def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:

@@ -76,7 +76,8 @@ def pick_brick(
     robot = spec.robot
     sim = state.sim
     belief = state.belief
-    choice = choose_brick(state.pose, belief, robot, view, spec.cover_margin)
+    predict = spec.grasp if spec.predict_grasp else None
+    choice = choose_brick(state.pose, belief, robot, view, spec.cover_margin, predict)
     b = jnp.maximum(choice.index, 0)
     world = sensor_world(model, sim)
     reach = brick_reachable(state.pose, BrickBelief(world.position, world.present), robot)

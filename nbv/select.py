@@ -15,7 +15,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from nbv import status
 from nbv.candidates import Candidates
-from nbv.grasp import top_face
+from nbv.grasp import GraspSpec, grasp, top_face
 from nbv.grid import nearest
 from nbv.mapview import MapView
 from nbv.robot import RobotSpec
@@ -120,6 +120,7 @@ def choose_brick(
     robot: RobotSpec,
     view: MapView | None = None,
     cover_margin: float | Array | None = 0.1,
+    predict: GraspSpec | None = None,
 ) -> BrickChoice:
     """The highest known brick within reach of base `pose` (the pick-order rule of Fig. 4.3c)
     that no known brick rests on; the highest covered one only if every brick in reach is
@@ -133,8 +134,16 @@ def choose_brick(
     Among the bricks one view reaches, the highest may still hold up one beyond the arm's
     reach: in Table 4.2's case 1 at thesis size, with the thesis' rule (no footprints), 58 of
     the 95 picks were of covered bricks and made 42 of the 44 falls.
+
+    With `predict` (a `GraspSpec`; None: off), a brick is a choice at all only where the
+    magnet, aimed at it, is predicted to lift a brick when the believed boxes are the world
+    (`nbv.grasp.grasp` against the belief): the fallback to covered bricks then leaves out
+    those under a believed brick the magnet would meet off its centre (one lying across, whose
+    own centre is out of reach), and no pick is tried when no choice is left.
     """
     ok = brick_reachable(pose, bricks, robot)
+    if predict is not None and bricks.rotation is not None and bricks.extents is not None:
+        ok = ok & _predicted_lift(bricks, ok, predict)
     free = ok & ~covered_bricks(bricks)
     if view is not None and cover_margin is not None:
         aim = aim_points(bricks)
@@ -145,6 +154,26 @@ def choose_brick(
     index = jnp.argmax(jnp.where(pool, bricks.position[:, 2], -jnp.inf))
     code = jnp.where(any_ok, status.OK, status.NO_REACHABLE_BRICK).astype(jnp.int32)
     return BrickChoice(jnp.where(any_ok, index, -1).astype(jnp.int32), any_ok, code)
+
+
+def _predicted_lift(bricks: BrickBelief, reachable: Bool[Array, " B"], spec: GraspSpec):
+    """Per believed brick: the magnet aimed at it lifts a brick, the belief taken as the world."""
+
+    def one(b):
+        return grasp(
+            bricks.position[b],
+            bricks.rotation[b],
+            bricks.extents[b],
+            bricks.position,
+            bricks.rotation,
+            bricks.extents,
+            bricks.valid,
+            reachable,
+            jnp.bool_(True),
+            spec,
+        ).success
+
+    return jax.vmap(one)(jnp.arange(bricks.position.shape[0]))
 
 
 def exclude_failed(

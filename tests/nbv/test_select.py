@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -162,3 +163,29 @@ def eqx_set_valid(cands, valid):
     import equinox as eqx
 
     return eqx.tree_at(lambda c: c.valid, cands, jnp.asarray(valid))
+
+
+def test_predicted_grasp_leaves_out_a_brick_under_one_the_magnet_meets_off_centre():
+    # a green brick in reach with a 1.8 m brick across its top face whose centre lies beyond
+    # the arm's reach: the magnet aimed at the green one meets the long one 0.8 m from its
+    # centre (a failed pick, cycle after cycle) and the fallback to covered bricks aims at it
+    from nbv.grasp import GraspSpec
+    from pose.rotation_averaging import quaternion_exp, quaternion_to_matrix
+
+    pose = jnp.asarray([0.0, 0.0, 0.0])
+    x = float(np.asarray(arm_base(pose, ROBOT))[0])
+    along_y = quaternion_to_matrix(quaternion_exp(jnp.asarray([0.0, 0.0, np.pi / 2])))
+    bricks = BrickBelief.from_poses(
+        jnp.asarray([[x + 0.5, 0.0, 0.1], [x + 1.3, 0.0, 0.3]]),
+        jnp.stack([along_y, jnp.eye(3)]),
+        jnp.asarray([[0.6, 0.2, 0.2], [1.8, 0.2, 0.2]]),
+        jnp.ones(2, bool),
+    )
+    fallback = choose_brick(pose, bricks, ROBOT)
+    assert bool(fallback.valid) and int(fallback.index) == 0
+    predicted = jax.jit(lambda p, b: choose_brick(p, b, ROBOT, predict=GraspSpec()))(pose, bricks)
+    assert not bool(predicted.valid) and int(predicted.index) == -1
+    # the long brick gone: the green one is predicted to lift and chosen
+    alone = eqx.tree_at(lambda b: b.valid, bricks, jnp.asarray([True, False]))
+    chosen = choose_brick(pose, alone, ROBOT, predict=GraspSpec())
+    assert bool(chosen.valid) and int(chosen.index) == 0
