@@ -10,7 +10,8 @@
 - selection: `select_nbv`, `select_random`, `choose_brick` (the highest reachable brick that no
   known brick rests on, `covered_bricks`, nor the map shows something across),
   `aim_points` (where the magnet lands), `exclude_failed` (the belief without the bricks
-  where picks failed); status codes in
+  where picks failed), `liftable` (without those the magnet is predicted not to lift);
+  status codes in
   `nbv.status`;
 - metrics: `nbv.metrics` (bricks %, map coverage %, falls, collisions); ground truth:
   `box_top_heights`;
@@ -90,6 +91,7 @@ from nbv.select import (
     aim_points,
     choose_brick,
     exclude_failed,
+    liftable,
     select_nbv,
     select_random,
 )
@@ -180,6 +182,7 @@ __all__ = [
     "choose_brick",
     "aim_points",
     "exclude_failed",
+    "liftable",
     "combine",
     "contour_reference",
     "covered_bricks",

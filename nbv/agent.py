@@ -95,9 +95,9 @@ class EpisodeSpec(eqx.Module):
     until a pick succeeds, and the belief leaves out the bricks whose top-face centre lies
     within this of it (`nbv.select.exclude_failed`; the robot knows where its magnet failed;
     a brick under another that no frame read otherwise fails the same pick cycle after
-    cycle); `predict_grasp` (static, default False: off): a brick is picked only where the
-    magnet aimed at it is predicted to lift one with the believed boxes as the world
-    (`nbv.select.choose_brick`'s `predict`, with `grasp`'s tolerances).
+    cycle); `predict_grasp` (static, default False: off): the belief holds only the bricks
+    the magnet aimed at them is predicted to lift, the believed boxes taken as the world
+    (`nbv.select.liftable`, with `grasp`'s tolerances), for the planner and the pick alike.
     """
 
     grid: GroundGrid

@@ -18,7 +18,7 @@ from nbv import status
 from nbv.agent import AgentState, EpisodeSpec, scan_obstacles, true_height
 from nbv.grasp import Grasp, grasp
 from nbv.mapview import MapView
-from nbv.select import choose_brick, exclude_failed
+from nbv.select import choose_brick, exclude_failed, liftable
 from nbv.sensing import sensor_world
 from nbv.tracks import remove_track, tracks_belief
 from nbv.utility import BrickBelief, brick_reachable
@@ -76,8 +76,7 @@ def pick_brick(
     robot = spec.robot
     sim = state.sim
     belief = state.belief
-    predict = spec.grasp if spec.predict_grasp else None
-    choice = choose_brick(state.pose, belief, robot, view, spec.cover_margin, predict)
+    choice = choose_brick(state.pose, belief, robot, view, spec.cover_margin)
     b = jnp.maximum(choice.index, 0)
     world = sensor_world(model, sim)
     reach = brick_reachable(state.pose, BrickBelief(world.position, world.present), robot)
@@ -109,6 +108,7 @@ def pick_brick(
     else:
         tracks = remove_track(state.tracks, jnp.where(choice.valid & ~other, b, -1))
         belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
+        belief = liftable(belief, spec.grasp if spec.predict_grasp else None)
     picked = state.picked | (jnp.arange(n) == index)
     failures = state.failures.add(state.pose[:2], ~success)
     failed_aims = state.failed_aims

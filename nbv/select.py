@@ -34,6 +34,7 @@ __all__ = [
     "aim_points",
     "choose_brick",
     "exclude_failed",
+    "liftable",
     "select_nbv",
     "select_random",
 ]
@@ -120,7 +121,6 @@ def choose_brick(
     robot: RobotSpec,
     view: MapView | None = None,
     cover_margin: float | Array | None = 0.1,
-    predict: GraspSpec | None = None,
 ) -> BrickChoice:
     """The highest known brick within reach of base `pose` (the pick-order rule of Fig. 4.3c)
     that no known brick rests on; the highest covered one only if every brick in reach is
@@ -134,16 +134,8 @@ def choose_brick(
     Among the bricks one view reaches, the highest may still hold up one beyond the arm's
     reach: in Table 4.2's case 1 at thesis size, with the thesis' rule (no footprints), 58 of
     the 95 picks were of covered bricks and made 42 of the 44 falls.
-
-    With `predict` (a `GraspSpec`; None: off), a brick is a choice at all only where the
-    magnet, aimed at it, is predicted to lift a brick when the believed boxes are the world
-    (`nbv.grasp.grasp` against the belief): the fallback to covered bricks then leaves out
-    those under a believed brick the magnet would meet off its centre (one lying across, whose
-    own centre is out of reach), and no pick is tried when no choice is left.
     """
     ok = brick_reachable(pose, bricks, robot)
-    if predict is not None and bricks.rotation is not None and bricks.extents is not None:
-        ok = ok & _predicted_lift(bricks, ok, predict)
     free = ok & ~covered_bricks(bricks)
     if view is not None and cover_margin is not None:
         aim = aim_points(bricks)
@@ -156,8 +148,15 @@ def choose_brick(
     return BrickChoice(jnp.where(any_ok, index, -1).astype(jnp.int32), any_ok, code)
 
 
-def _predicted_lift(bricks: BrickBelief, reachable: Bool[Array, " B"], spec: GraspSpec):
-    """Per believed brick: the magnet aimed at it lifts a brick, the belief taken as the world."""
+def liftable(bricks: BrickBelief, spec: GraspSpec | None) -> BrickBelief:
+    """`bricks` without those the magnet, aimed at them, is predicted not to lift, the believed
+    boxes taken as the world (`nbv.grasp.grasp` against the belief, every believed brick in
+    reach): a brick under a believed one that the magnet would meet far off that one's centre
+    (a long brick lying across it) leaves the belief until the one on top is gone. The
+    prediction does not depend on where the base stands, so the planner's pick order and the
+    pick agree. Unchanged when `spec` is None or the belief holds no boxes."""
+    if spec is None or bricks.rotation is None or bricks.extents is None:
+        return bricks
 
     def one(b):
         return grasp(
@@ -168,12 +167,13 @@ def _predicted_lift(bricks: BrickBelief, reachable: Bool[Array, " B"], spec: Gra
             bricks.rotation,
             bricks.extents,
             bricks.valid,
-            reachable,
+            bricks.valid,
             jnp.bool_(True),
             spec,
         ).success
 
-    return jax.vmap(one)(jnp.arange(bricks.position.shape[0]))
+    lift = jax.vmap(one)(jnp.arange(bricks.position.shape[0]))
+    return eqx.tree_at(lambda b: b.valid, bricks, bricks.valid & lift)
 
 
 def exclude_failed(

@@ -12,7 +12,7 @@ from nbv.candidates import CandidateSpec, pile_candidates
 from nbv.grid import GroundGrid, cell_centres
 from nbv.mapview import MapView
 from nbv.robot import RobotSpec, arm_base
-from nbv.select import choose_brick, select_nbv, select_random
+from nbv.select import choose_brick, liftable, select_nbv, select_random
 from nbv.utility import BrickBelief, FailureMemory, Utility, UtilitySpec, utility
 
 GRID = GroundGrid.around([0.0, 0.0], 1.5, 0.1)
@@ -165,7 +165,7 @@ def eqx_set_valid(cands, valid):
     return eqx.tree_at(lambda c: c.valid, cands, jnp.asarray(valid))
 
 
-def test_predicted_grasp_leaves_out_a_brick_under_one_the_magnet_meets_off_centre():
+def test_liftable_leaves_out_a_brick_under_one_the_magnet_meets_off_centre():
     # a green brick in reach with a 1.8 m brick across its top face whose centre lies beyond
     # the arm's reach: the magnet aimed at the green one meets the long one 0.8 m from its
     # centre (a failed pick, cycle after cycle) and the fallback to covered bricks aims at it
@@ -183,9 +183,11 @@ def test_predicted_grasp_leaves_out_a_brick_under_one_the_magnet_meets_off_centr
     )
     fallback = choose_brick(pose, bricks, ROBOT)
     assert bool(fallback.valid) and int(fallback.index) == 0
-    predicted = jax.jit(lambda p, b: choose_brick(p, b, ROBOT, predict=GraspSpec()))(pose, bricks)
+    kept = jax.jit(lambda b: liftable(b, GraspSpec()))(bricks)
+    np.testing.assert_array_equal(np.asarray(kept.valid), [False, True])  # the long one stays
+    predicted = choose_brick(pose, kept, ROBOT)
     assert not bool(predicted.valid) and int(predicted.index) == -1
-    # the long brick gone: the green one is predicted to lift and chosen
+    # the long brick gone: the green one is predicted to lift again
     alone = eqx.tree_at(lambda b: b.valid, bricks, jnp.asarray([True, False]))
-    chosen = choose_brick(pose, alone, ROBOT, predict=GraspSpec())
-    assert bool(chosen.valid) and int(chosen.index) == 0
+    np.testing.assert_array_equal(np.asarray(liftable(alone, GraspSpec()).valid), [True, False])
+    assert liftable(bricks, None) is bricks
