@@ -18,6 +18,7 @@ EXPERIMENTS: dict[str, str] = {
     "fig3_7_to_3_10": "paper_figs.fig3_7_to_3_10",
     "table3_1": "paper_figs.table3_1",
     "gpis_sphere": "paper_figs.gpis_sphere",
+    "gpis_real_sequence": "paper_figs.gpis_real_sequence",
     "fig4_6": "paper_figs.fig4_6",
     "table4_1": "paper_figs.table4_1",
     "table4_2": "paper_figs.table4_2",
