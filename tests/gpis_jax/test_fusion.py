@@ -165,6 +165,18 @@ def test_non_finite_pose_is_a_clear_error_eagerly_and_under_jit():
         jax.block_until_ready(jax.jit(lambda m, T: integrate(m, depth, K, T)[0].points)(m, bad))
     with pytest.raises(ValueError, match="4x4"):
         integrate(m, depth, K, T[:3])
+    # a scaled rotation, a reflection and a projective bottom row are not rigid
+    scaled, mirrored, projective = T.copy(), T.copy(), T.copy()
+    scaled[:3, :3] *= 1.1
+    mirrored[:3, 0] *= -1
+    projective[3, 0] = 0.1
+    for bad_pose in (scaled, mirrored, projective):
+        with pytest.raises(ValueError, match="not a rigid transform"):
+            integrate(m, depth, K, bad_pose)
+    with pytest.raises(Exception, match="not a rigid transform"):
+        jax.block_until_ready(
+            jax.jit(lambda m, T: integrate(m, depth, K, T)[0].points)(m, scaled)
+        )
     with pytest.raises(ValueError, match=r"\(H, W\)"):
         integrate(m, depth[0], K, T)
     with pytest.raises(ValueError, match="fx, fy > 0"):
