@@ -18,11 +18,14 @@
   `GPISMap`, `MapSample`, `ClassicField`, `LogField`;
 - online fusion of depth frames, one jitted call a frame: `integrate`, `observe_frame`,
   `frame_normals`, `measurement_noise`, `FusionConfig`, `NoiseModel`, `FrameStats`;
+- a metric distance from the map: `nearest_surface` (the signed distance to the nearest fused
+  point), `NearestSurface`;
 - dynamic scenes: the 2.5D free-space removal test `free_space_test` (over a known ground,
   `ground_fill`: how far a ray without a return saw free space) and the virtual wall
   `virtual_wall`, `VirtualWall`;
 """
 
+from gpis_jax.distance import NearestSurface, nearest_surface
 from gpis_jax.dynamic import VirtualWall, free_space_test, ground_fill, virtual_wall
 from gpis_jax.fields import (
     ClassicGPIS,
@@ -114,6 +117,7 @@ __all__ = [
     "Matern32",
     "Matern52",
     "Mesh",
+    "NearestSurface",
     "NoiseModel",
     "Prediction",
     "Product",
@@ -142,6 +146,7 @@ __all__ = [
     "log_gpis_lambda",
     "marching_cubes",
     "measurement_noise",
+    "nearest_surface",
     "negative_log_marginal_likelihood",
     "nlml_and_grad",
     "observe_frame",

@@ -1,0 +1,74 @@
+"""A metric distance from the map: the signed distance to its nearest fused surface point.
+
+The GP fields of `query_map` are metric only near the surface (the classic field is not a
+distance at all away from it; log-GPIS bends with the kernel), and outside every cluster they
+read the prior. The map's fused points are samples of the surface, each with a normal; the
+distance to the nearest one is a Euclidean distance to the sampled surface, off by at most
+about half the sample spacing at the surface and by a vanishing share far from it:
+
+    d̂(x) = sign(n_p · (x - p)) |x - p|,   p = argmin_{valid p_i} |x - p_i|
+
+with `n_p` the point's (outward, camera-facing) normal. Exact nearest neighbours by brute
+force, in chunks of queries (`chunk`) against every point slot (invalid slots masked): pure,
+jit- and vmap-able, `O(Q N)` work. The sign is that of the nearest point's side, which is
+wrong behind thin structures seen from one side only.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from gpis_jax.map import GPISMap
+
+__all__ = ["NearestSurface", "nearest_surface"]
+
+
+class NearestSurface(NamedTuple):
+    """`nearest_surface`'s result per query: `distance` `float[Q]` (signed, metres; +inf with
+    no valid point), `index` `int32[Q]` (the nearest point's slot, -1 none), `point`
+    `float[Q, 3]` and `normal` `float[Q, 3]` of that point (zeros with none)."""
+
+    distance: Float[Array, " Q"]
+    index: Int[Array, " Q"]
+    point: Float[Array, "Q 3"]
+    normal: Float[Array, "Q 3"]
+
+
+def nearest_surface(m: GPISMap, x: Float[ArrayLike, "Q 3"], *, chunk: int = 1024) -> NearestSurface:
+    """The signed distance from each query to the map's nearest valid fused point (module
+    docstring).
+
+    **Arguments:** `m`, the map; `x` `float[Q, 3]` world points; `chunk` (static) queries per
+    step (memory: `chunk · max_points` distances).
+
+    **Returns:** a `NearestSurface`.
+    """
+    x = jnp.asarray(x, m.dtype)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"query points must have shape (Q, 3), got {x.shape}")
+    q = x.shape[0]
+    pad = (-q) % chunk
+    xs = jnp.concatenate([x, jnp.zeros((pad, 3), x.dtype)]).reshape(-1, chunk, 3)
+    points, normals, valid = m.points, m.normals, m.valid
+
+    def step(xb):
+        d2 = jnp.sum((xb[:, None, :] - points[None, :, :]) ** 2, axis=-1)
+        d2 = jnp.where(valid[None, :], d2, jnp.inf)
+        i = jnp.argmin(d2, axis=1)
+        return i, d2[jnp.arange(xb.shape[0]), i]
+
+    index, d2 = jax.lax.map(step, xs)
+    index, d2 = index.reshape(-1)[:q], d2.reshape(-1)[:q]
+    found = jnp.isfinite(d2)
+    p = jnp.where(found[:, None], points[index], 0.0)
+    n = jnp.where(found[:, None], normals[index], 0.0)
+    side = jnp.sum(n * (x - p), axis=-1)
+    # double where: a query on a point has distance 0 with a finite gradient
+    safe = jnp.where(found & (d2 > 0), d2, 1.0)
+    magnitude = jnp.where(found & (d2 > 0), jnp.sqrt(safe), jnp.where(found, 0.0, jnp.inf))
+    distance = jnp.where(side < 0, -magnitude, magnitude)
+    return NearestSurface(distance, jnp.where(found, index, -1).astype(jnp.int32), p, n)
