@@ -9,7 +9,9 @@ log-GPIS. Measured:
 - the median angle between the map's normal and the true normal on the surface (GPisMap:
   0.7°);
 - the field (signed distance) error at ±1 and ±2 cm from the surface along the normal, for the
-  classic field (metric only near the surface) and log-GPIS.
+  classic field (metric only near the surface) and log-GPIS;
+- the metric distance's error (`gpis_jax.nearest_surface`: the signed distance to the map's
+  nearest fused point) from -5 cm to +50 cm along the normal, on the classic map.
 
 Quick mode: 160 x 120 frames and 24 training points per cluster (full: 640 x 480, the size of
 GPisMap's experiment, and 32), fewer rays.
@@ -28,7 +30,15 @@ import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gpis_jax import ClassicField, LogField, Matern32, create_map, integrate, query_map  # noqa: E402
+from gpis_jax import (  # noqa: E402
+    ClassicField,
+    LogField,
+    Matern32,
+    create_map,
+    integrate,
+    nearest_surface,
+    query_map,
+)
 from paper_figs._analytic_scenes import (  # noqa: E402
     Scene,
     Sphere,
@@ -42,6 +52,8 @@ from paper_figs.registry import Row  # noqa: E402
 TITLE = "GPIS on a sphere (r = 0.1 m, 8 views at 0.6 m): zero-crossing radius, normals, field"
 SPHERE = Sphere((0.0, 0.0, 0.0), 0.1)
 OFFSETS = (-0.02, -0.01, 0.01, 0.02)
+# where the metric distance (`gpis_jax.nearest_surface`) is read: near, and far off the surface
+METRIC_OFFSETS = (-0.05, -0.02, -0.01, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5)
 SETTINGS = {
     True: dict(width=160, height=120, rays=300, cluster_points=24),
     False: dict(width=640, height=480, rays=2000, cluster_points=32),
@@ -113,7 +125,12 @@ def evaluate(m, rng, rays):
     s = distance(m, p)
     angle = np.degrees(np.arccos(np.clip(np.sum(s.normal * n, 1), -1, 1)))
     field = {off: distance(m, p + off * n).distance - off for off in OFFSETS}
+    metric = {
+        off: float(np.mean(np.abs(np.asarray(nearest_surface(m, p + off * n).distance) - off)))
+        for off in METRIC_OFFSETS
+    }
     return dict(
+        metric=metric,
         rmse=float(np.sqrt(np.nanmean((radius - SPHERE.radius) ** 2))),
         found=float(np.mean(np.isfinite(radius))),
         normal=float(np.median(angle)),
@@ -212,6 +229,16 @@ def _run(quick: bool, out: Path) -> list[Row]:
                     f"{1e3 * r['field'][off]:.2f} mm",
                 )
             )
+    for off, err in results["classic"]["metric"].items():
+        rows.append(
+            Row(
+                "GPisMap sphere",
+                f"metric distance error at {100 * off:+.0f} cm (nearest fused point)",
+                "<= 5 mm within 5 cm, <= 10 % of d to 0.5 m (issue)",
+                f"{1e3 * err:.2f} mm ({100 * err / abs(off):.2f} % of d)",
+                "`gpis_jax.nearest_surface` of the classic map, mean over the surface samples",
+            )
+        )
     first, rest = times["classic"][0], np.median(times["classic"][1:])
     rows.append(
         Row(
