@@ -10,7 +10,8 @@
 - selection: `select_nbv`, `select_random`, `choose_brick` (the highest reachable brick that no
   known brick rests on, `covered_bricks`, nor the map shows something across),
   `aim_points` (where the magnet lands), `exclude_failed` (the belief without the bricks
-  where picks failed), `liftable` (without those the magnet is predicted not to lift);
+  where picks failed), `liftable` (without those the magnet is predicted not to lift),
+  `pickable` (both, as the loop applies them);
   status codes in
   `nbv.status`;
 - metrics: `nbv.metrics` (bricks %, map coverage %, falls, collisions); ground truth:
@@ -92,6 +93,7 @@ from nbv.select import (
     choose_brick,
     exclude_failed,
     liftable,
+    pickable,
     select_nbv,
     select_random,
 )
@@ -183,6 +185,7 @@ __all__ = [
     "aim_points",
     "exclude_failed",
     "liftable",
+    "pickable",
     "combine",
     "contour_reference",
     "covered_bricks",

@@ -18,7 +18,7 @@ from nbv import status
 from nbv.agent import AgentState, EpisodeSpec, scan_obstacles, true_height
 from nbv.grasp import Grasp, grasp
 from nbv.mapview import MapView
-from nbv.select import choose_brick, exclude_failed, liftable
+from nbv.select import choose_brick, pickable
 from nbv.sensing import sensor_world
 from nbv.tracks import remove_track, tracks_belief
 from nbv.utility import BrickBelief, brick_reachable
@@ -40,8 +40,8 @@ class ObjectBox(NamedTuple):
 class PickOutcome(NamedTuple):
     """`pick_brick`'s result: the new `state`; `success`; the true `brick` lifted (-1 none);
     the pick `status`; `falls`; `ok` (the physics stayed healthy); the `box` that leaves the
-    map; the `grasp` against the truth; `attempted` (a believed brick was aimed at); `forget`
-    (the `box` leaves the map: the aimed brick was lifted, not one met early above it)."""
+    map; the `grasp` against the truth; `attempted` (a believed brick was aimed at); and
+    `forget`, derived (the `box` leaves the map)."""
 
     state: AgentState
     success: Bool[Array, ""]
@@ -52,7 +52,11 @@ class PickOutcome(NamedTuple):
     box: ObjectBox  # the lifted brick as believed, where it was grasped (unless `success`)
     grasp: Grasp
     attempted: Bool[Array, ""]
-    forget: Bool[Array, ""]
+
+    @property
+    def forget(self) -> Bool[Array, ""]:
+        """The `box` leaves the map: the aimed brick was lifted, not one met early above it."""
+        return self.success & ~self.grasp.early
 
 
 def pick_brick(
@@ -63,7 +67,7 @@ def pick_brick(
     None), a brick under something the map shows above its top face is passed over while
     another is in reach (`choose_brick`). A failed pick's aim is remembered until a pick
     succeeds (`spec.aim_memory`), and the belief leaves out the bricks there
-    (`nbv.select.exclude_failed`).
+    (`nbv.select.pickable`).
 
     The magnet aims at the believed top-face centre and lifts the true brick it meets there
     when it lands within `spec.grasp`'s tolerances (`nbv.grasp.grasp`); otherwise the pick
@@ -108,7 +112,6 @@ def pick_brick(
     else:
         tracks = remove_track(state.tracks, jnp.where(choice.valid & ~other, b, -1))
         belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
-        belief = liftable(belief, spec.grasp if spec.predict_grasp else None)
     picked = state.picked | (jnp.arange(n) == index)
     failures = state.failures.add(state.pose[:2], ~success)
     failed_aims = state.failed_aims
@@ -117,7 +120,9 @@ def pick_brick(
         # failed one may be the one just lifted
         failed_aims = failed_aims.add(g.aim[:2], choice.valid & ~success)
         failed_aims = eqx.tree_at(lambda f: f.valid, failed_aims, failed_aims.valid & ~success)
-        belief = exclude_failed(belief, failed_aims, spec.aim_memory)
+    belief = pickable(
+        belief, failed_aims, spec.aim_memory, spec.grasp if spec.predict_grasp else None
+    )
     # The pile changed: the laser scans it again from where the base stands.
     obstacles = scan_obstacles(
         state.obstacles, true_height(model, result.state, spec.grid), state.pose, spec
@@ -147,5 +152,4 @@ def pick_brick(
         box,
         g,
         choice.valid,
-        success & ~other,
     )

@@ -35,6 +35,7 @@ __all__ = [
     "choose_brick",
     "exclude_failed",
     "liftable",
+    "pickable",
     "select_nbv",
     "select_random",
 ]
@@ -174,6 +175,21 @@ def liftable(bricks: BrickBelief, spec: GraspSpec | None) -> BrickBelief:
 
     lift = jax.vmap(one)(jnp.arange(bricks.position.shape[0]))
     return eqx.tree_at(lambda b: b.valid, bricks, bricks.valid & lift)
+
+
+def pickable(
+    bricks: BrickBelief,
+    failed_aims: FailureMemory | None,
+    aim_memory: float | Array | None,
+    grasp_spec: GraspSpec | None,
+) -> BrickBelief:
+    """The belief the planner and the pick read: `bricks` without those the magnet is
+    predicted not to lift (`liftable`, with `grasp_spec`; None: off) and without those where a
+    remembered pick failed (`exclude_failed`, within `aim_memory`; no `failed_aims`: off)."""
+    bricks = liftable(bricks, grasp_spec)
+    if failed_aims is None or aim_memory is None:
+        return bricks
+    return exclude_failed(bricks, failed_aims, aim_memory)
 
 
 def exclude_failed(

@@ -24,7 +24,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from nbv.perceivers import SensorWorld
 from nbv.robot import camera_pose, intrinsics
-from nbv.select import exclude_failed, liftable
+from nbv.select import pickable
 from nbv.tracks import tracks_belief, update_tracks
 from nbv.utility import BrickBelief
 from scenes import quat_to_matrix
@@ -133,12 +133,13 @@ def see(
         state = eqx.tree_at(lambda s_: s_.belief, state, belief)
     else:
         state = perceive_bricks(model, state, key, spec)
-    if spec.predict_grasp:  # only bricks the magnet is predicted to lift are pickable
-        state = eqx.tree_at(lambda s_: s_.belief, state, liftable(state.belief, spec.grasp))
-    if state.failed_aims is None:
-        return state
-    # where a pick failed since the last that succeeded, nothing is believed pickable
-    belief = exclude_failed(state.belief, state.failed_aims, spec.aim_memory)
+    # what the planner and the pick may aim at (`nbv.select.pickable`)
+    belief = pickable(
+        state.belief,
+        state.failed_aims,
+        spec.aim_memory,
+        spec.grasp if spec.predict_grasp else None,
+    )
     return eqx.tree_at(lambda s_: s_.belief, state, belief)
 
 

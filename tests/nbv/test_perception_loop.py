@@ -39,6 +39,12 @@ def spec_for(perceiver):
     return EpisodeSpec(grid=GroundGrid.around([0.0, -1.5], 2.5, 0.1), perceiver=perceiver)
 
 
+def with_tracks(state, tracks, spec):
+    """`state` believing `tracks` (its belief their confirmed part)."""
+    belief = tracks_belief(tracks, spec.tracking, spec.pick_uncovered)
+    return eqx.tree_at(lambda s: (s.tracks, s.belief), state, (tracks, belief))
+
+
 def near(belief, xyz, radius=0.1):
     d = np.linalg.norm(np.asarray(belief.position) - np.asarray(xyz)[None], axis=-1)
     return np.asarray(belief.valid) & (d <= radius)
@@ -93,12 +99,7 @@ def test_a_pick_lands_where_the_belief_says(model_and_sim):
     assert bool(good.forget) and not bool(good.grasp.early)  # its box leaves the map
     # the same belief 0.2 m off along the brick: the magnet lands off centre and lifts nothing
     moved = state.tracks.position.at[slot].add(jnp.asarray([0.2, 0.0, 0.0]))
-    tracks = eqx.tree_at(lambda t: t.position, state.tracks, moved)
-    wrong = eqx.tree_at(
-        lambda s: (s.tracks, s.belief),
-        state,
-        (tracks, tracks_belief(tracks, spec.tracking, spec.pick_uncovered)),
-    )
+    wrong = with_tracks(state, eqx.tree_at(lambda t: t.position, state.tracks, moved), spec)
     bad = picker(wrong)
     assert bool(bad.attempted) and not bool(bad.success) and int(bad.brick) == -1
     assert float(bad.grasp.offset) > 0.15
@@ -123,12 +124,7 @@ def test_a_brick_met_early_is_lifted_and_the_believed_one_kept(model_and_sim):
     state = perceive_bricks(model, state, jax.random.PRNGKey(0), spec)
     slot = int(np.flatnonzero(near(state.belief, BRICKS[0]))[0])
     low = state.tracks.position.at[slot].add(jnp.asarray([0.0, 0.0, -0.25]))
-    tracks = eqx.tree_at(lambda t: t.position, state.tracks, low)
-    state = eqx.tree_at(
-        lambda s: (s.tracks, s.belief),
-        state,
-        (tracks, tracks_belief(tracks, spec.tracking, spec.pick_uncovered)),
-    )
+    state = with_tracks(state, eqx.tree_at(lambda t: t.position, state.tracks, low), spec)
     out = jax.jit(lambda st: pick_brick(model, st, spec))(state)
     assert bool(out.success) and int(out.brick) == 0 and bool(out.grasp.early)
     assert bool(out.state.tracks.alive[slot]) and not bool(out.forget)
