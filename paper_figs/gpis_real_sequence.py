@@ -43,12 +43,14 @@ from gpis_jax import (  # noqa: E402
     ClassicField,
     Matern32,
     create_map,
+    grid_points,
     integrate,
     marching_cubes,
     query_map,
 )
 from paper_figs._data import living_room_sequence  # noqa: E402
 from paper_figs.registry import Row  # noqa: E402
+from scenes.camera import Camera, project  # noqa: E402
 
 TITLE = "GPIS on a real RGB-D sequence (living room, 5 frames) against Open3D's TSDF"
 # the box the five frames' returns lie in (metres, world), with a margin
@@ -98,11 +100,24 @@ def fuse(depth, poses, K, cfg):
 
 
 def _grid(res: float):
-    lo, hi = np.asarray(LOWER), np.asarray(UPPER)
-    shape = tuple(int(np.floor((h - l) / res)) + 1 for l, h in zip(lo, hi, strict=True))
+    lo = np.asarray(LOWER)
+    shape = tuple(int(np.floor((h - l) / res)) + 1 for l, h in zip(LOWER, UPPER, strict=True))
     upper = lo + res * (np.asarray(shape) - 1)
-    axes = [lo[i] + res * np.arange(shape[i]) for i in range(3)]
-    return lo, upper, shape, np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return lo, upper, shape, np.asarray(grid_points(lo, upper, shape)).reshape(-1, 3)
+
+
+def _query(m, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The map's distance and variance at `x` (N, 3), in padded batches of one shape (one
+    compiled query)."""
+    distance, variance = np.empty(len(x)), np.empty(len(x))
+    for i in range(0, len(x), QUERY_BATCH):
+        part = x[i : i + QUERY_BATCH]
+        pad = np.zeros((QUERY_BATCH, 3), np.float32)
+        pad[: len(part)] = part
+        s = query_map(m, jnp.asarray(pad))
+        distance[i : i + len(part)] = np.asarray(s.distance)[: len(part)]
+        variance[i : i + len(part)] = np.asarray(s.variance)[: len(part)]
+    return distance, variance
 
 
 def sample_volume(m, res: float):
@@ -115,13 +130,7 @@ def sample_volume(m, res: float):
     ask = np.flatnonzero(slot >= 0)
     distance = np.full(len(x), res, np.float64)
     variance = np.ones(len(x), np.float64)
-    for i in range(0, len(ask), QUERY_BATCH):
-        idx = ask[i : i + QUERY_BATCH]
-        pad = np.zeros((QUERY_BATCH, 3), np.float32)
-        pad[: len(idx)] = x[idx]
-        s = query_map(m, jnp.asarray(pad))
-        distance[idx] = np.asarray(s.distance)[: len(idx)]
-        variance[idx] = np.asarray(s.variance)[: len(idx)]
+    distance[ask], variance[ask] = _query(m, x[ask])
     return lo, hi, distance.reshape(shape), variance.reshape(shape), len(ask) / len(x)
 
 
@@ -154,16 +163,15 @@ def tsdf_mesh(depth, poses, K, res: float):
 
 
 def _samples(vertices, faces, n: int, seed: int) -> np.ndarray:
-    """`n` points uniform on a triangle mesh's surface."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    rng = np.random.default_rng(seed)
-    k = rng.choice(len(f), size=n, p=area / area.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    return (1 - s)[:, None] * a[k] + (s * (1 - r2))[:, None] * b[k] + (s * r2)[:, None] * c[k]
+    """`n` points uniform on a triangle mesh's surface (Open3D's `sample_points_uniformly`)."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(faces, np.int32)),
+    )
+    return np.asarray(mesh.sample_points_uniformly(n).points)
 
 
 def compare(ours: np.ndarray, peer: np.ndarray, threshold: float = F_THRESHOLD) -> dict:
@@ -189,10 +197,9 @@ def disagreement(vertices, depth, poses, K, gate: float = 0.05) -> np.ndarray:
     h, w = depth.shape[1:]
     residuals = []
     for d, T in zip(depth, poses, strict=True):
-        p = (vertices - T[:3, 3]) @ T[:3, :3]  # camera frame
-        z = p[:, 2]
-        u = np.round(K[0, 0] * p[:, 0] / np.maximum(z, 1e-9) + K[0, 2]).astype(int)
-        v = np.round(K[1, 1] * p[:, 1] / np.maximum(z, 1e-9) + K[1, 2]).astype(int)
+        uv, z = project(jnp.asarray(vertices), Camera(jnp.asarray(K), jnp.asarray(T), h, w))
+        uv, z = np.asarray(uv), np.asarray(z)
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
         inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         seen = np.zeros(len(vertices))
         seen[inside] = d[v[inside], u[inside]]  # 0: no return
@@ -221,12 +228,7 @@ def run(quick: bool, out: Path) -> list[Row]:
     stats = compare(ours_pts, peer_pts)
 
     verts = np.asarray(mesh.vertices, np.float64)
-    at = np.zeros((len(verts) + (-len(verts)) % QUERY_BATCH, 3), np.float32)
-    at[: len(verts)] = verts
-    var_v = np.concatenate(
-        [np.asarray(query_map(m, jnp.asarray(at[i : i + QUERY_BATCH])).variance)
-         for i in range(0, len(at), QUERY_BATCH)]
-    )[: len(verts)]
+    _, var_v = _query(m, verts)
     spread = disagreement(verts, depth, poses, K)
     ok = np.isfinite(spread)
     rho = float(spearmanr(spread[ok], var_v[ok]).statistic)
