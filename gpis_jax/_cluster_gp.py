@@ -12,6 +12,13 @@ is then a few matrix products: with `k_f = cov(f(x), y)` `(B, M)` and `k_g = cov
 the formulas of `gpis_jax.gp.predict` (which these equal, see the tests) with `K⁻¹` formed once
 per fit instead of two products with `L⁻¹` per query. For stationary kernels the covariance
 blocks of all query/training pairs come from the kernel's radial profile in one vectorised pass.
+
+**Choosing clusters cheaply.** With gradient observations `n = M (d+1)`, and the variance's
+product `k_f K⁻¹` costs `B n²`. The map picks the clusters a query blends by the variance of the
+*value observations alone*, `σ_f² = k(x, x) - φᵀ K_ff⁻¹ φ` with `φ = cov(f(x), f(X))` `(B, M)`
+and `K_ff` the value entries' block of the same noisy `K` (`value_variance`): `(d+1)²` times
+cheaper, and never below the full posterior variance (conditioning on the gradients as well can
+only lower it). Without gradient observations it is the posterior variance itself.
 """
 
 from __future__ import annotations
@@ -31,7 +38,9 @@ class ClusterGP(eqx.Module):
     """One cluster's GP, as predictions need it (a leading pool axis on every array field).
 
     `x` `float[M, d]`, `alpha` `float[n]`, `k_inv` `float[n, n]`, `mean` `float[]`,
-    `normal_weights` `float[n, d]` or None; `n = M (d+1)` with gradient observations, else `M`.
+    `normal_weights` `float[n, d]` or None; `n = M (d+1)` with gradient observations, else `M`;
+    `value_k_inv` `float[M, M]`: `K_ff⁻¹` of the value entries alone (module docstring; unused
+    entries zeroed), or None without gradient observations (then `k_inv` is it).
     """
 
     x: Float[Array, "M d"]
@@ -39,6 +48,7 @@ class ClusterGP(eqx.Module):
     k_inv: Float[Array, "n n"]
     mean: Float[Array, ""]
     normal_weights: Float[Array, "n d"] | None
+    value_k_inv: Float[Array, "M M"] | None
     with_grad: bool = eqx.field(static=True)
 
 
@@ -51,15 +61,28 @@ class BlockPrediction(NamedTuple):
 
 
 def from_posterior(post: GPPosterior, normal_weights: Array | None = None) -> ClusterGP:
-    """The prediction data of one fitted posterior (`K⁻¹ = L⁻ᵀ L⁻¹`, unused entries zeroed)."""
+    """The prediction data of one fitted posterior (`K⁻¹ = L⁻ᵀ L⁻¹`, unused entries zeroed;
+    `K_ff = L_f L_fᵀ` from the value rows `L_f` of `L`, inverted by its own Cholesky factor)."""
     k_inv = post.chol_inv.T @ post.chol_inv
     both = post.mask[:, None] & post.mask[None, :]
+    value_k_inv = None
+    if post.with_grad:
+        rows = post.x.shape[1] + 1  # the value entry of each point leads its (f, ∇f) group
+        chol_f = post.chol[::rows]
+        use = post.mask[::rows]
+        pair = use[:, None] & use[None, :]
+        k_ff = jnp.where(pair, chol_f @ chol_f.T, jnp.eye(use.shape[0], dtype=k_inv.dtype))
+        inv_f = jax.scipy.linalg.cho_solve(
+            (jnp.linalg.cholesky(k_ff), True), jnp.eye(use.shape[0], dtype=k_inv.dtype)
+        )
+        value_k_inv = jnp.where(pair, inv_f, 0)
     return ClusterGP(
         x=post.x,
         alpha=post.alpha,
         k_inv=jnp.where(both, k_inv, 0),
         mean=post.mean,
         normal_weights=normal_weights,
+        value_k_inv=value_k_inv,
         with_grad=post.with_grad,
     )
 
@@ -137,3 +160,14 @@ def predict_block(
     grad_var = 2 * prior[:, 1:] - 2 * jnp.einsum("bdn,bn->bd", kg, u)
     normal = None if c.normal_weights is None else kf @ c.normal_weights
     return BlockPrediction(mean, var, grad_mean, grad_var, normal)
+
+
+def value_variance(
+    kernel: Kernel, c: ClusterGP, xq: Float[Array, "B d"], prior_var: Float[Array, " B"]
+) -> Float[Array, " B"]:
+    """`σ_f² = k(x, x) - φᵀ K_ff⁻¹ φ`: one cluster's posterior variance given its value
+    observations alone (module docstring), the cheap score by which the map picks the clusters
+    a query blends; `prior_var` is `k(x, x)` per query."""
+    phi, _ = cross_covariances(kernel, xq, c.x, False)
+    k_inv = c.value_k_inv if c.with_grad else c.k_inv
+    return jnp.maximum(prior_var - jnp.sum((phi @ k_inv) * phi, -1), 0)

@@ -23,14 +23,19 @@ dirty clusters, `refit_batch` at a time (a gather of their training sets, a vmap
 scatter back into the pool), inside one `lax.while_loop` until none is dirty. So an update
 costs the changed points plus their clusters: linear in the number of surface points touched.
 
-**Queries.** `query_map` evaluates, for each query point, the (up to) 8 clusters whose boxes contain
-it and blends the `blend` of them with the smallest posterior variance, with weights
-proportional to the inverse variances (GPisMap takes the nearest cluster and falls back on the
-best two of three by variance). Gradients blend with the same weights (the weights' own
-gradients are left out, as in GPisMap). A point with no cluster reads the prior: mean `m`,
-variance `k(x, x)`, zero gradients. For speed on accelerators the queries are sorted by their
-2 x 2 x 2 cluster group and cut into blocks of `query_block` queries of one group, so a block
-gathers its 8 posteriors once and predicts with matrix products.
+**Queries.** A query point lies in the boxes of (up to) 8 clusters; `query_map` blends the
+`blend` of them with the smallest posterior variance, with weights proportional to the inverse
+variances (GPisMap takes the nearest cluster and falls back on the best two of three by
+variance). Gradients blend with the same weights (the weights' own gradients are left out, as
+in GPisMap). A point with no cluster reads the prior: mean `m`, variance `k(x, x)`, zero
+gradients. Two stages keep the cost at `blend` full predictions a query rather than 8:
+(1) the queries are sorted by their 2 x 2 x 2 cluster group and cut into blocks of
+`query_block` queries of one group; a block gathers its 8 clusters once and scores each by the
+variance its *value* observations alone give (`(d+1)²` times cheaper than the full variance
+and an upper bound on it; `gpis_jax._cluster_gp.value_variance`), and each query keeps the
+`blend` lowest; (2) the (query, cluster) pairs are sorted by cluster into blocks of one
+cluster, predicted in full (mean, variance and both gradients) with matrix products, and
+blended by their full variances.
 """
 
 from __future__ import annotations
@@ -47,7 +52,13 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from gpis_jax import fields
 from gpis_jax._camera import lift
-from gpis_jax._cluster_gp import ClusterGP, from_posterior, predict_block, prior_at
+from gpis_jax._cluster_gp import (
+    ClusterGP,
+    from_posterior,
+    predict_block,
+    prior_at,
+    value_variance,
+)
 from gpis_jax.kernels import Kernel
 
 __all__ = [
@@ -218,6 +229,7 @@ def _empty_cluster(field, m: int, dtype) -> ClusterGP:
         k_inv=jnp.zeros((n, n), dtype),
         mean=jnp.asarray(field.bias if with_grad else 0, dtype),
         normal_weights=None if with_grad or not field.signed else jnp.zeros((n, 3), dtype),
+        value_k_inv=jnp.zeros((m, m), dtype) if with_grad else None,
         with_grad=with_grad,
     )
 
@@ -692,19 +704,30 @@ def _quarter_octave(n: int) -> int:
     return next(m << k for m in (4, 5, 6, 7, 8) if m << k >= n)
 
 
-@eqx.filter_jit
-def _blocks_needed(m: GPISMap, x: Float[Array, "Q 3"]) -> Int[Array, ""]:
-    """Blocks the queries need, counted on the device (only this scalar goes to the host)."""
-    keys, _ = _group_keys(m, x)
+def _count_blocks(keys: Int[Array, " Q"], block: int) -> Int[Array, ""]:
+    """Blocks of `block` that `_block_layout` makes of `keys` (runs of one key, cut every
+    `block`)."""
     skeys = jnp.sort(keys)
     start = jnp.concatenate([jnp.ones(1, bool), skeys[1:] != skeys[:-1]])
     pos = jnp.arange(keys.shape[0], dtype=jnp.int32)
     rank = pos - lax.cummax(jnp.where(start, pos, 0))
-    return jnp.sum(start | (rank % m.query_block == 0), dtype=jnp.int32)
+    return jnp.sum(start | (rank % block == 0), dtype=jnp.int32)
 
 
-def _predict_block(m: GPISMap, key, xb: Float[Array, "B 3"]):
-    """All 8 clusters of one group at a block of queries: fields `(8, B, …)` and a mask."""
+@eqx.filter_jit
+def _blocks_needed(m: GPISMap, x: Float[Array, "Q 3"]) -> Int[Array, ""]:
+    """Blocks the queries need, counted on the device (only this scalar goes to the host)."""
+    keys, _ = _group_keys(m, x)
+    return _count_blocks(keys, m.query_block)
+
+
+def _select_block(m: GPISMap, key, xb: Float[Array, "B 3"], blend: int):
+    """Stage 1 of a query: of the 8 clusters of one group, the `blend` with the lowest value
+    variance (`gpis_jax._cluster_gp.value_variance`) per query of a block.
+
+    **Returns:** pool slots `(B, blend)`, whether each holds a cluster with data `(B, blend)`,
+    and how many of the 8 clusters have data.
+    """
     shape = tuple(g + 1 for g in m.grid)
     corner = _unflat(shape, jnp.minimum(key, math.prod(shape) - 1)) - 1
     corners = jnp.asarray(np.indices((2, 2, 2)).reshape(3, -1).T, jnp.int32)
@@ -713,9 +736,13 @@ def _predict_block(m: GPISMap, key, xb: Float[Array, "B 3"]):
     slot = m.cluster_slot[tuple(jnp.where(in_grid[:, None], cells, 0).T)]
     have = in_grid & (slot >= 0) & (key < _INT_MAX)
     gathered = jax.tree.map(lambda a: a[jnp.where(have, slot, 0)], m.clusters)
-    prior = prior_at(m.kernel, xb)
-    pred = jax.vmap(lambda c: predict_block(m.kernel, c, xb, prior))(gathered)
-    return pred, have
+    prior = prior_at(m.kernel, xb)[:, 0]
+    var = jax.vmap(lambda c: value_variance(m.kernel, c, xb, prior))(gathered)  # (8, B)
+    var = jnp.where(have[:, None], var, jnp.inf).T
+    _, idx = lax.top_k(-var, blend)  # ties: the lower corner index, as a stable sort
+    ok = jnp.isfinite(jnp.take_along_axis(var, idx, 1))
+    count = jnp.broadcast_to(jnp.sum(have, dtype=jnp.int32), (xb.shape[0],))
+    return slot[idx], ok, count
 
 
 def _unit(v: Array) -> Array:
@@ -754,21 +781,17 @@ def _to_sample(field, mean, var, grad_mean, grad_var, normal, clusters) -> MapSa
     )
 
 
-def _blend(m: GPISMap, pred, have, x: Float[Array, "Q 3"], blend: int) -> MapSample:
-    """Blend the `blend` lowest-variance clusters per query by inverse variance."""
+def _blend(m: GPISMap, pred, have, x: Float[Array, "Q 3"], count) -> MapSample:
+    """Blend each query's chosen clusters (axis 1 of `pred` and `have`) by inverse variance."""
     dtype = m.dtype
-    var = jnp.where(have, pred.var, jnp.inf)  # (Q, 8)
-    _, idx = lax.top_k(-var, min(blend, 8))
-    sel_var = jnp.take_along_axis(var, idx, 1)
-    sel = jnp.isfinite(sel_var)
+    var = jnp.where(have, pred.var, jnp.inf)  # (Q, blend)
     tiny = jnp.sqrt(jnp.finfo(dtype).tiny)
-    w = jnp.where(sel, 1 / jnp.maximum(jnp.where(sel, sel_var, 1), tiny), 0)
+    w = jnp.where(have, 1 / jnp.maximum(jnp.where(have, var, 1), tiny), 0)
     total = jnp.sum(w, 1, keepdims=True)
     any_ = total[:, 0] > 0
     w = w / jnp.where(any_[:, None], total, 1)
 
     def mix(a):
-        a = jnp.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), 1)
         return jnp.sum(w.reshape(w.shape + (1,) * (a.ndim - 2)) * a, 1)
 
     prior_mean, prior_var = _prior(m, x)
@@ -777,7 +800,6 @@ def _blend(m: GPISMap, pred, have, x: Float[Array, "Q 3"], blend: int) -> MapSam
     gm = jnp.where(any_[:, None], mix(pred.grad_mean), 0)
     gv = jnp.where(any_[:, None], mix(pred.grad_var), 0)
     normal = None if pred.normal is None else jnp.where(any_[:, None], mix(pred.normal), 0)
-    count = jnp.sum(have, 1, dtype=jnp.int32)
     return _to_sample(m.field, mean, v, gm, gv, normal, count)
 
 
@@ -788,29 +810,66 @@ def _prior(m: GPISMap, x):
 
 
 @eqx.filter_jit
-def _query(m: GPISMap, x, blend: int, n_blocks: int, chunk: int) -> MapSample:
-    q = x.shape[0]
+def _select(m: GPISMap, x, blend: int, n_blocks: int, chunk: int):
+    """Stage 1 over all queries: sorted by group into blocks, each query's chosen pool slots.
+
+    **Returns:** the sort `order`, the pair keys `(Q·blend,)` (a slot, or `_INT_MAX` where no
+    cluster was chosen; in sorted query order), the clusters with data per sorted query and the
+    blocks used."""
     b = m.query_block
     keys, _ = _group_keys(m, x)
     order, blk, lane, block_key, used = _block_layout(keys, b, n_blocks)
+    xb = jnp.zeros((n_blocks, b, 3), x.dtype).at[blk, lane].set(x[order], mode="drop")
+    slot, ok, count = lax.map(
+        lambda a: _select_block(m, a[0], a[1], blend), (block_key, xb), batch_size=chunk
+    )
+    pair_key = jnp.where(ok[blk, lane], slot[blk, lane], _INT_MAX).reshape(-1)
+    return order, pair_key, count[blk, lane], used
+
+
+@eqx.filter_jit
+def _pair_blocks_needed(m: GPISMap, pair_key: Int[Array, " P"]) -> Int[Array, ""]:
+    return _count_blocks(pair_key, m.query_block)
+
+
+@eqx.filter_jit
+def _predict_pairs(m: GPISMap, x, selected, blend: int, n_blocks: int, n_pair_blocks: int,
+                   chunk: int) -> MapSample:
+    """Stage 2: the full posterior of every (query, chosen cluster) pair, the pairs sorted by
+    cluster into blocks of one cluster each, then blended and put back in query order."""
+    order, pair_key, count, used = selected
+    q, b = x.shape[0], m.query_block
     xs = x[order]
-    xb = jnp.zeros((n_blocks, b, 3), x.dtype).at[blk, lane].set(xs, mode="drop")
+    p = q * blend
+    porder, pblk, plane, pblock_key, pused = _block_layout(pair_key, b, n_pair_blocks)
+    xb = jnp.zeros((n_pair_blocks, b, 3), x.dtype).at[pblk, plane].set(
+        jnp.repeat(xs, blend, axis=0)[porder], mode="drop"
+    )
 
     def per_block(args):
         key, xq = args
-        return _predict_block(m, key, xq)
+        c = jax.tree.map(lambda a: a[jnp.minimum(key, m.max_clusters - 1)], m.clusters)
+        return predict_block(m.kernel, c, xq)
 
-    pred, have = lax.map(per_block, (block_key, xb), batch_size=chunk)
-    # Back to one row per sorted query: (Q, 8, …).
-    pred = jax.tree.map(lambda a: jnp.moveaxis(a, 1, 2)[blk, lane], pred)
-    out = _blend(m, pred, have[blk], xs, blend)
+    pred = lax.map(per_block, (pblock_key, xb), batch_size=chunk)
+    back = jnp.zeros(p, jnp.int32).at[porder].set(jnp.arange(p, dtype=jnp.int32))
+    pred = jax.tree.map(lambda a: a[pblk, plane][back].reshape(q, blend, *a.shape[2:]), pred)
+    have = (pair_key < _INT_MAX).reshape(q, blend)
+    out = _blend(m, pred, have, xs, count)
     inverse = jnp.zeros(q, jnp.int32).at[order].set(jnp.arange(q, dtype=jnp.int32))
     out = jax.tree.map(lambda a: a[inverse], out)
     return eqx.error_if(
-        out, used > n_blocks,
+        out, (used > n_blocks) | (pused > n_pair_blocks),
         "gpis_jax.map.query_map: max_blocks is too small for these queries (their 2x2x2 "
         "cluster groups need more blocks); leave it None",
     )
+
+
+def _whole(n_blocks: int, chunk: int) -> tuple[int, int]:
+    """`(blocks, chunk)` with the blocks a whole number of chunks: `lax.map` would compile a
+    second program for a remainder."""
+    chunk = max(1, min(int(chunk), int(n_blocks)))
+    return -(-int(n_blocks) // chunk) * chunk, chunk
 
 
 def query_map(
@@ -826,16 +885,18 @@ def query_map(
     **Arguments:**
 
     - `m`: the map; `x`: `float[Q, 3]` world points.
-    - `blend`: static, how many of the lowest-variance clusters to blend (1 to 8).
-    - `max_blocks`: static number of query blocks. By default it is counted exactly on the
-        host when `x` is concrete (rounded up to the next of 4, 5, 6, 7 times a power of two,
-        so few sizes compile and at most a quarter of the blocks is padding), and
-        under `jit` the safe bound `⌈Q / query_block⌉ + min(Q, groups)`. Too small a value
-        raises a run-time error rather than returning wrong values.
-    - `chunk`: blocks evaluated together (memory: `chunk · 8` gathered cluster GPs). By
-        default 128 on the CPU and 512 on accelerators, where each `lax.map` step costs a few
-        kernel launches (on an H100, 10⁶ queries took 41 ms at 128, 38 ms at 512, 46 ms at
-        2048).
+    - `blend`: static, how many of the clusters holding a query to blend (1 to 8): those with
+        the lowest value variance (module docstring).
+    - `max_blocks`: static number of the first stage's query blocks. By default it is counted
+        exactly on the host when `x` is concrete (rounded up to the next of 4, 5, 6, 7 times a
+        power of two, so few sizes compile and at most a quarter of the blocks is padding),
+        and under `jit` the safe bound `⌈Q / query_block⌉ + min(Q, groups)`; the second
+        stage's blocks are counted the same way (bound `⌈Q·blend / query_block⌉ +
+        min(Q·blend, max_clusters + 1)`). Too small a value raises a run-time error rather
+        than returning wrong values.
+    - `chunk`: first-stage blocks evaluated together (memory: `chunk · 8` gathered cluster
+        GPs; the second stage takes `8 · chunk` blocks of one cluster). By default 128 on the
+        CPU and 512 on accelerators, where each `lax.map` step costs a few kernel launches.
 
     **Returns:** a `MapSample`: signed distance, gradient, normal, variances and the gradient
     of the variance at every query. Queries outside every cluster (or non-finite) read the
@@ -850,17 +911,27 @@ def query_map(
     if q == 0:
         z, z3 = jnp.zeros((0,), m.dtype), jnp.zeros((0, 3), m.dtype)
         return MapSample(z, z, z3, z3, z, z, z3, jnp.zeros((0,), jnp.int32))
+    traced = isinstance(x, jax.core.Tracer) or isinstance(m.cell, jax.core.Tracer)
     if max_blocks is None:
         groups = math.prod(g + 1 for g in m.grid) + 1
         bound = -(-q // m.query_block) + min(q, groups)
-        if isinstance(x, jax.core.Tracer) or isinstance(m.cell, jax.core.Tracer):
+        if traced:
             max_blocks = bound
         else:
             need = int(_blocks_needed(m, x))
             max_blocks = min(_quarter_octave(need), bound)
     if chunk is None:
         chunk = 128 if jax.default_backend() == "cpu" else 512
-    # Whole chunks only: `lax.map` would compile a second program for a remainder.
-    chunk = max(1, min(int(chunk), int(max_blocks)))
-    max_blocks = -(-int(max_blocks) // chunk) * chunk
-    return _query(m, x, blend, max_blocks, chunk)
+    max_blocks, chunk = _whole(max_blocks, chunk)
+    selected = _select(m, x, blend, max_blocks, chunk)
+    # Stage 2 blocks hold one cluster each (stage 1's: eight), so eight times as many fit in
+    # the same memory. Under `jit` the safe bound: every pair block full but one per cluster.
+    pairs = q * blend
+    pair_bound = -(-pairs // m.query_block) + min(pairs, m.max_clusters + 1)
+    if traced:
+        pair_blocks = pair_bound
+    else:
+        need = int(_pair_blocks_needed(m, selected[1]))
+        pair_blocks = min(_quarter_octave(need), pair_bound)
+    pair_blocks, pair_chunk = _whole(pair_blocks, 8 * chunk)
+    return _predict_pairs(m, x, selected, blend, max_blocks, pair_blocks, pair_chunk)

@@ -148,8 +148,22 @@ _oracle_fit = jax.jit(
 _oracle_query = jax.jit(fields.query)
 
 
+def value_variance_oracle(points, noise, x):
+    """`k(x, x) - φᵀ (K_ff + diag(noise))⁻¹ φ`: a cluster's variance from its values alone, by
+    a dense numpy solve (the Matern 3/2 covariance written out)."""
+
+    def matern(a, b):
+        r = np.linalg.norm(a[:, None] - b[None], axis=-1) * np.sqrt(3) / KERNEL.scale
+        return (1 + r) * np.exp(-r)
+
+    k = matern(points, points) + np.diag(noise)
+    phi = matern(x[None], points)[0]
+    return 1.0 - phi @ np.linalg.solve(k, phi)
+
+
 def cluster_oracle_fields(points, normals, noise, grad_noise, x):
-    """Per query: the classic fields of the clusters whose boxes hold it, by a numpy loop."""
+    """Per query: the classic fields of the clusters whose boxes hold it, by a numpy loop, and
+    each cluster's value variance (`value_variance_oracle`)."""
     rel = (x - LOWER) / CELL
     base = np.floor(rel + 0.5).astype(int) - 1
     grid = np.round((UPPER - LOWER) / CELL).astype(int)
@@ -174,11 +188,12 @@ def cluster_oracle_fields(points, normals, noise, grad_noise, x):
 
         f = _oracle_fit(padded(points), padded(normals), np.where(pad, padded(noise), 1), pad,
                         np.where(pad, padded(grad_noise), 1))
-        out.append(_oracle_query(f, jnp.asarray(x)))
+        out.append((_oracle_query(f, jnp.asarray(x)),
+                    value_variance_oracle(points[inside], noise[inside], x)))
     return out
 
 
-def test_queries_blend_the_lowest_variance_clusters_as_a_loop_oracle():
+def test_queries_blend_the_lowest_value_variance_clusters_as_a_loop_oracle():
     rng = np.random.default_rng(2)
     p, n = voxel_points(rng, np.array([0.01, -0.02, 0.015]), 0.05, 30)
     s, g = noise_of(len(p), rng)
@@ -192,8 +207,11 @@ def test_queries_blend_the_lowest_variance_clusters_as_a_loop_oracle():
         if not samples:
             assert float(got.distance[i]) == pytest.approx(0.2)
             continue
+        score = np.array([v for _, v in samples])
+        samples = [t for t, _ in samples]
         var = np.array([float(t.variance) for t in samples])
-        best = np.argsort(var, kind="stable")[:2]
+        assert np.all(var <= score + 1e-12)  # the gradients can only lower the variance
+        best = np.argsort(score, kind="stable")[:2]
         w = (1 / var[best]) / np.sum(1 / var[best])
         dist = sum(wi * float(samples[j].distance) for wi, j in zip(w, best, strict=True))
         grad = sum(wi * np.asarray(samples[j].gradient) for wi, j in zip(w, best, strict=True))
@@ -351,9 +369,13 @@ def test_float32_map_stays_float32_and_matches_float64():
     a, b = ask(m64, xq), ask(m32, xq)
     assert b.distance.dtype == jnp.float32 and m32.clusters.k_inv.dtype == jnp.float32
     # float32 variances near the data are only good to ~1e-3 absolute (as the exact field's;
-    # the blend weights inherit it), so normals agree to ~1 degree.
+    # the blend weights inherit it), so normals agree to ~1 degree, but for query 12, whose
+    # second and third clusters' value variances are 0.2 % apart: float32 picks the other one
+    # of the near tie, and the two clusters' normals differ by 2 degrees.
     np.testing.assert_allclose(b.distance, a.distance, atol=5e-4)
-    np.testing.assert_allclose(b.normal, a.normal, atol=2e-2)
+    close = np.arange(len(xq)) != 12
+    np.testing.assert_allclose(b.normal[close], a.normal[close], atol=2e-2)
+    np.testing.assert_allclose(b.normal[12], a.normal[12], atol=4e-2)
 
 
 def test_bad_arguments_raise():
