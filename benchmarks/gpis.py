@@ -43,6 +43,8 @@ def parse_args(argv=None):
     parser.add_argument("--chunks", type=int, nargs="+", default=[None],
                         help="query_map chunk sizes to time (the first is the headline; "
                         "default: query_map's own)")
+    parser.add_argument("--refit-batch", type=int, default=128,
+                        help="clusters refitted together (create_map's refit_batch)")
     parser.add_argument("--no-octomap", action="store_true")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     return parser.parse_args(argv)
@@ -79,7 +81,7 @@ def bench_fusion(args, dtype, width, height):
     m = create_map(
         [-0.45, -0.45, -0.06], [0.45, 0.45, 0.22], kernel=Matern32(0.04), field=ClassicField(),
         cell=0.05, leaf_per_cell=4, max_points=32768, max_clusters=4096, cluster_points=24,
-        refit_batch=128, query_block=128, dtype=dtype,
+        refit_batch=args.refit_batch, query_block=128, dtype=dtype,
     )
     frames_dev = [(jax.device_put(np.asarray(d, dtype)), np.asarray(T, dtype)) for d, T in frames]
     start = time.perf_counter()
