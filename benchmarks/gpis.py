@@ -129,6 +129,7 @@ def bench_fusion(args, dtype, width, height):
             octo.append(time.perf_counter() - start)
         row["octomap_ms"] = 1e3 * float(np.median(octo))
         row["speedup_vs_octomap"] = row["octomap_ms"] / row["ours_steady_ms"]
+    row["memory"] = memory_row(m, tree if octomap is not None else None)
     print(
         f"fusion {row['frame']}: first call {first:.1f} s; new-surface frames "
         f"{row['ours_new_surface_ms']:.1f} ms, steady {row['ours_steady_ms']:.1f} ms"
@@ -138,6 +139,66 @@ def bench_fusion(args, dtype, width, height):
         flush=True,
     )
     return row, m
+
+
+def memory_row(m, tree=None, res=0.01, near=0.01):
+    """Bytes per m² of mapped surface, ours against OctoMap's `memoryUsage` on the same frames.
+
+    The mapped surface is the area of our map's mesh (marching cubes of `query_map`'s distance
+    on a `res` grid over the map's box) where a fused point lies within `near` of a triangle's
+    centroid (the field's zero set away from the data is no mapped surface); both maps' bytes
+    are divided by it. Ours is given three ways: as allocated (every fixed capacity), in
+    use (per-point and per-cluster bytes times the points and clusters held, plus the dense
+    voxel and cell grids, which grow with the box's volume, not the surface) and the dense
+    grids alone.
+    """
+    import jax
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from gpis_jax import grid_points, marching_cubes, query_map
+
+    lower = np.asarray(m.origin, np.float64)
+    upper = lower + float(m.cell) * np.asarray(m.grid)
+    shape = tuple(int(np.floor((h - lo) / res)) + 1 for lo, h in zip(lower, upper, strict=True))
+    upper = lower + res * (np.asarray(shape) - 1)
+    x = np.asarray(grid_points(lower, upper, shape)).reshape(-1, 3)
+    s = query_map(m, x.astype(m.dtype))
+    mesh = marching_cubes(np.asarray(s.distance).reshape(shape), lower, upper)
+    tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    fused = np.asarray(m.points)[np.asarray(m.valid)]
+    gap, _ = cKDTree(fused).query(tri.mean(axis=1))
+    tri = tri[gap <= near]
+    area = 0.5 * float(np.sum(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0],
+                                                      tri[:, 2] - tri[:, 0]), axis=1)))
+    n, c = m.max_points, m.max_clusters
+    per_point = sum(a.nbytes for a in (m.points, m.normals, m.noise, m.grad_noise, m.valid,
+                                       m.virtual, m.voxel)) / n
+    per_cluster = (sum(a.nbytes for a in jax.tree.leaves(m.clusters)) + m.slot_cell.nbytes) / c
+    dense = m.voxel_index.nbytes + m.cluster_slot.nbytes + m.dirty.nbytes
+    allocated = sum(a.nbytes for a in jax.tree.leaves(m) if hasattr(a, "nbytes"))
+    in_use = per_point * int(m.num_points) + per_cluster * int(m.num_clusters) + dense
+    row = {
+        "mapped_area_m2": area,
+        "ours_allocated_bytes_per_m2": allocated / area,
+        "ours_in_use_bytes_per_m2": in_use / area,
+        "ours_dense_grids_bytes_per_m2": dense / area,
+        "ours_bytes_per_point": per_point,
+        "ours_bytes_per_cluster": per_cluster,
+    }
+    if tree is not None:
+        row["octomap_bytes_per_m2"] = tree.memoryUsage() / area
+        row["octomap_leaves"] = int(tree.getNumLeafNodes())
+    print(
+        f"memory per m^2 of mapped surface ({area:.3f} m^2): ours allocated "
+        f"{row['ours_allocated_bytes_per_m2'] / 1e6:.2f} MB, in use "
+        f"{row['ours_in_use_bytes_per_m2'] / 1e6:.2f} MB (dense grids "
+        f"{row['ours_dense_grids_bytes_per_m2'] / 1e6:.2f} MB; {per_point:.0f} B a point, "
+        f"{per_cluster:.0f} B a cluster)"
+        + (f"; OctoMap {row['octomap_bytes_per_m2'] / 1e6:.3f} MB" if tree is not None else ""),
+        flush=True,
+    )
+    return row
 
 
 def bench_queries(args, m, n_queries):
