@@ -21,12 +21,19 @@
 - a metric distance from the map: `nearest_surface` (the signed distance to the nearest fused
   point), `NearestSurface`;
 - dynamic scenes: the 2.5D free-space removal test `free_space_test` (over a known ground,
-  `ground_fill`: how far a ray without a return saw free space) and the virtual wall
+  `ground_fill`: how far a ray without a return saw free space; its tolerance from a sensor's
+  noise, `sensor_margins`) and the virtual wall
   `virtual_wall`, `VirtualWall`;
 """
 
 from gpis_jax.distance import NearestSurface, nearest_surface
-from gpis_jax.dynamic import VirtualWall, free_space_test, ground_fill, virtual_wall
+from gpis_jax.dynamic import (
+    VirtualWall,
+    free_space_test,
+    ground_fill,
+    sensor_margins,
+    virtual_wall,
+)
 from gpis_jax.fields import (
     ClassicGPIS,
     FieldSample,
@@ -158,6 +165,7 @@ __all__ = [
     "query_batch",
     "query_map",
     "remove_points",
+    "sensor_margins",
     "variance_gradient",
     "virtual_wall",
     "write_ply",

@@ -12,6 +12,14 @@ with `n_p` the point's (outward, camera-facing) normal. Exact nearest neighbours
 force, in chunks of queries (`chunk`) against every point slot (invalid slots masked): pure,
 jit- and vmap-able, `O(Q N)` work. The sign is that of the nearest point's side, which is
 wrong behind thin structures seen from one side only.
+
+*A known ground plane* (`ground_z`, as `gpis_jax.FusionConfig.ground_z`): a scene standing on
+the plane `z = ground_z` has surface beyond the mapped box too, where the map holds no point
+(a pile mapped in a box of its size: the nearest surface of a point 0.5 m above a brick is
+often the ground outside the box). The plane then counts as a surface with normal `+z`, and
+`d̂(x) = x_z - ground_z` wherever that is nearer than the nearest point, but inside an object
+(the nearest point says so, and the query is above the plane): the ground under an object is
+not exposed.
 """
 
 from __future__ import annotations
@@ -29,8 +37,9 @@ __all__ = ["NearestSurface", "nearest_surface"]
 
 class NearestSurface(NamedTuple):
     """`nearest_surface`'s result per query: `distance` `float[Q]` (signed, metres; +inf with
-    no valid point), `index` `int32[Q]` (the nearest point's slot, -1 none), `point`
-    `float[Q, 3]` and `normal` `float[Q, 3]` of that point (zeros with none)."""
+    no valid point and no ground), `index` `int32[Q]` (the nearest point's slot; -1 none, -2
+    the ground plane), `point` `float[Q, 3]` and `normal` `float[Q, 3]` of that point (the
+    query's foot on the plane and `+z` for the ground; zeros with none)."""
 
     distance: Float[Array, " Q"]
     index: Int[Array, " Q"]
@@ -38,12 +47,20 @@ class NearestSurface(NamedTuple):
     normal: Float[Array, "Q 3"]
 
 
-def nearest_surface(m: GPISMap, x: Float[ArrayLike, "Q 3"], *, chunk: int = 1024) -> NearestSurface:
+def nearest_surface(
+    m: GPISMap,
+    x: Float[ArrayLike, "Q 3"],
+    *,
+    chunk: int = 1024,
+    ground_z: ArrayLike | None = None,
+) -> NearestSurface:
     """The signed distance from each query to the map's nearest valid fused point (module
     docstring).
 
     **Arguments:** `m`, the map; `x` `float[Q, 3]` world points; `chunk` (static) queries per
-    step (memory: `chunk · max_points` distances).
+    step (memory: `chunk · max_points` distances); `ground_z`: the height of a known ground
+    plane (world z, metres; traced), which then counts as surface (module docstring); None:
+    the fused points alone.
 
     **Returns:** a `NearestSurface`.
     """
@@ -71,4 +88,16 @@ def nearest_surface(m: GPISMap, x: Float[ArrayLike, "Q 3"], *, chunk: int = 1024
     safe = jnp.where(found & (d2 > 0), d2, 1.0)
     magnitude = jnp.where(found & (d2 > 0), jnp.sqrt(safe), jnp.where(found, 0.0, jnp.inf))
     distance = jnp.where(side < 0, -magnitude, magnitude)
-    return NearestSurface(distance, jnp.where(found, index, -1).astype(jnp.int32), p, n)
+    index = jnp.where(found, index, -1).astype(jnp.int32)
+    if ground_z is not None:
+        g = jnp.asarray(ground_z, x.dtype)
+        height = x[:, 2] - g
+        # Not inside an object: the ground under a brick is no exposed surface.
+        plane = (jnp.abs(height) < jnp.abs(distance)) & ((distance >= 0) | (height < 0))
+        foot = x.at[:, 2].set(g)
+        up = jnp.zeros_like(x).at[:, 2].set(1.0)
+        distance = jnp.where(plane, height, distance)
+        index = jnp.where(plane, -2, index).astype(jnp.int32)
+        p = jnp.where(plane[:, None], foot, p)
+        n = jnp.where(plane[:, None], up, n)
+    return NearestSurface(distance, index, p, n)

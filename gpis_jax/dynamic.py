@@ -8,7 +8,7 @@ and pixel `(u, v) = π(K, Rᵀ(p - t))`. If the pixel lies in the image and the 
 depth `D` there, the ray of that pixel travelled through free space up to `D`. So `p` has gone
 (or was never there) when
 
-    z  <  D_min(u, v) - (margin + relative · D_min(u, v)),
+    z  <  D_min(u, v) - (margin + relative · D_min + quadratic · D_min²),
 
 where `D_min` is the smallest valid depth in a `(2 window + 1)²` pixel neighbourhood (a point
 at a depth edge, projected a fraction of a pixel off, must not be judged by the background
@@ -16,6 +16,15 @@ behind the edge; any pixel without a return in the window makes the test abstain
 behind the camera, outside the image, occluded (`z ≥ D`), or within the margin of the measured
 surface are kept. Removal happens in the same update that integrates the frame
 (`gpis_jax.fusion.integrate`), before the frame's own points are added.
+
+*The tolerance* is the sensor's: a point within it of the measured surface cannot be told from
+that surface in one frame. For a depth noise `σ(D) = σ₀ + σ₂ D²` (stereo cameras; a
+time-of-flight camera's is nearly flat), `sensor_margins` gives `k σ(D)` plus a floor, so the
+test removes what lies more than `k` standard deviations in front of the measurement (the
+window's minimum of `(2 window + 1)²` noisy depths already sits about 1.5 σ below the surface,
+so a static point is removed only if its own error exceeds about `(k + 1.5) σ`). With exact
+frames (simulated without noise) only the floor is left, and everything that the frame shows
+to be gone by more than the floor goes.
 
 *Rays without a return, over known ground (optional, `ground_z`).* A camera low beside a pile
 sees its upper layers against the sky or against ground beyond its range: those rays return
@@ -79,7 +88,14 @@ from gpis_jax._camera import (
     to_world,
 )
 
-__all__ = ["VirtualWall", "free_space_test", "ground_fill", "min_depth_window", "virtual_wall"]
+__all__ = [
+    "VirtualWall",
+    "free_space_test",
+    "ground_fill",
+    "min_depth_window",
+    "sensor_margins",
+    "virtual_wall",
+]
 
 # 4-neighbours (dv, du): right, left, down, up.
 _NEIGHBOURS = ((0, 1), (0, -1), (1, 0), (-1, 0))
@@ -125,6 +141,7 @@ def free_space_test(
     min_depth: ArrayLike = 0.0,
     max_depth: ArrayLike = jnp.inf,
     ground_z: ArrayLike | None = None,
+    quadratic: ArrayLike = 0.0,
 ) -> Bool[Array, " N"]:
     """Which mapped points the depth image shows to lie in free space (module docstring).
 
@@ -134,8 +151,9 @@ def free_space_test(
     - `depth`: `float[H, W]` z-depth image (0 / NaN / inf or outside `(min_depth, max_depth)`:
         no return, the test abstains there).
     - `K`: `float[3, 3]` intrinsics; `T_world_cam`: `float[4, 4]` camera-to-world pose.
-    - `margin` (metres) and `relative` (fraction of the measured depth): how far in front of
-        the measured surface a point must lie to be removed.
+    - `margin` (metres), `relative` (fraction of the measured depth `D`) and `quadratic`
+        (per metre, times `D²`): how far in front of the measured surface a point must lie to
+        be removed (`sensor_margins` derives them from a depth-noise model).
     - `window`: static pixel radius of the neighbourhood whose smallest depth is compared.
     - `ground_z`: height of a known ground plane (world z, metres): pixels without a return
         then count as free up to it or to `max_depth` (module docstring). None: they abstain.
@@ -150,18 +168,37 @@ def free_space_test(
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
     return _free_test(points, jnp.asarray(valid, bool), depth, K, T, margin, relative, window,
-                      min_depth, max_depth, ground_z)
+                      min_depth, max_depth, ground_z, quadratic)
 
 
 @eqx.filter_jit
 def _free_test(points, valid, depth, K, T, margin, relative, window, min_depth, max_depth,
-               ground_z):
+               ground_z, quadratic):
     _, ok = backproject(depth, K, min_depth=min_depth, max_depth=max_depth)
     dtype = points.dtype
     margin, relative = jnp.asarray(margin, dtype), jnp.asarray(relative, dtype)
     if ground_z is not None:
         ground_z, max_depth = jnp.asarray(ground_z, dtype), jnp.asarray(max_depth, dtype)
-    return _free(points, valid, depth, ok, K, T, margin, relative, window, ground_z, max_depth)
+    return _free(points, valid, depth, ok, K, T, margin, relative, window, ground_z, max_depth,
+                 jnp.asarray(quadratic, dtype))
+
+
+def sensor_margins(
+    sigma_0: float, sigma_z2: float, *, sigmas: float = 2.0, floor: float = 0.002
+) -> dict:
+    """The removal test's tolerance for a depth sensor of noise `σ(D) = σ₀ + σ₂ D²` (metres;
+    `scenes.DepthNoise`'s `sigma_0`, `sigma_z2`): `floor + sigmas · σ(D)` (module docstring).
+
+    **Returns:** the keywords `margin`, `relative` and `quadratic` of `free_space_test` and of
+    `gpis_jax.FusionConfig`, e.g. `FusionConfig(**sensor_margins(0.001, 0.01))` for the D435
+    model (2.5 cm at 0.8 m), `sensor_margins(0, 0)` for exact frames (the 2 mm floor).
+    """
+    if min(sigma_0, sigma_z2, sigmas, floor) < 0:
+        raise ValueError(
+            f"sensor_margins needs non-negative values, got sigma_0={sigma_0}, "
+            f"sigma_z2={sigma_z2}, sigmas={sigmas}, floor={floor}"
+        )
+    return dict(margin=floor + sigmas * sigma_0, relative=0.0, quadratic=sigmas * sigma_z2)
 
 
 def ground_fill(
@@ -185,7 +222,7 @@ def ground_fill(
 
 
 def _free(points, valid, depth, depth_ok, K, T, margin, relative, window, ground_z=None,
-          max_depth=None):
+          max_depth=None, quadratic=0.0):
     h, w = depth.shape
     fill = None if ground_z is None else ground_fill(K, T, depth.shape, ground_z, max_depth)
     dmin = min_depth_window(depth, depth_ok, window, fill)
@@ -197,7 +234,8 @@ def _free(points, valid, depth, depth_ok, K, T, margin, relative, window, ground
     u = jnp.clip(pix[:, 0], 0, w - 1).astype(jnp.int32)
     v = jnp.clip(pix[:, 1], 0, h - 1).astype(jnp.int32)
     d = dmin[v, u]
-    tol = jnp.asarray(margin, points.dtype) + jnp.asarray(relative, points.dtype) * d
+    tol = (jnp.asarray(margin, points.dtype) + jnp.asarray(relative, points.dtype) * d
+           + jnp.asarray(quadratic, points.dtype) * d * d)
     return valid & inside & (d > 0) & (p_cam[:, 2] < d - tol)
 
 

@@ -99,10 +99,12 @@ class FusionConfig(eqx.Module):
         `min_change`: fusions changing a point less than this are skipped
         (`gpis_jax.map.insert_points`).
     - `remove`: run the free-space removal test (False: static fusion, as GPisMap);
-        `margin`, `relative`, `window` (static): its tolerance and pixel window
-        (`gpis_jax.dynamic`); `ground_z`: a known ground plane's height, over which rays
-        without a return count as free up to the plane or `max_depth` (None: they abstain;
-        `gpis_jax.dynamic`).
+        `margin`, `relative`, `quadratic`, `window` (static): its tolerance `margin +
+        relative·D + quadratic·D²` at measured depth `D` and its pixel window
+        (`gpis_jax.dynamic`; `gpis_jax.sensor_margins` sets the tolerance from a sensor's
+        noise; the defaults, 1 cm + 1 %, are a fixed guess); `ground_z`: a known ground
+        plane's height, over which rays without a return count as free up to the plane or
+        `max_depth` (None: they abstain; `gpis_jax.dynamic`).
     - `wall` (static): add virtual-wall points; `wall_noise`, `wall_grad_noise`: their noise
         variances (30 times a real point's, so that the wall reads as an uncertain surface);
         `wall_min_gap`, `wall_near` and (static) `wall_stride`, `wall_edges`, `wall_samples`,
@@ -120,6 +122,7 @@ class FusionConfig(eqx.Module):
     remove: Bool[Array, ""] = eqx.field(default=True, converter=_flag)
     margin: Float[Array, ""] = eqx.field(default=0.01, converter=_scalar)
     relative: Float[Array, ""] = eqx.field(default=0.01, converter=_scalar)
+    quadratic: Float[Array, ""] = eqx.field(default=0.0, converter=_scalar)
     window: int = eqx.field(default=1, static=True)
     ground_z: Float[Array, ""] | None = eqx.field(default=None, converter=_optional_scalar)
     wall: bool = eqx.field(default=False, static=True)
@@ -255,6 +258,7 @@ def _integrate(m: GPISMap, depth, K, T, config: FusionConfig):
     gone = _free(
         m.points, m.valid, depth, depth_ok, K, T, config.margin.astype(dtype),
         config.relative.astype(dtype), config.window, ground_z, config.max_depth.astype(dtype),
+        config.quadratic.astype(dtype),
     ) & config.remove
     removed = jnp.sum(gone, dtype=jnp.int32)
     m = _remove(m, gone)

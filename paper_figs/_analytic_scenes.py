@@ -30,6 +30,7 @@ __all__ = [
     "sample_box_surface",
     "sample_sphere_surface",
     "sdf",
+    "slide_pile",
 ]
 
 
@@ -216,6 +217,25 @@ def box_pile(seed: int = 0) -> tuple[Scene, int]:
     bricks.append(Box((0.11, 0.01, 0.09), half, -0.1))
     primitives = (Ground(0.0), *bricks)
     return Scene(primitives), len(primitives) - 1
+
+
+def slide_pile() -> tuple[Scene, Scene, Box]:
+    """A second pile for the removal test, laid out unlike `box_pile` (a crossed stack: four
+    bricks side by side across x, two along x on top), and the same pile after its back top
+    brick slid 8 cm along x, within 2 degrees of its long axis (still resting on the lower
+    layer).
+
+    Returns the scene before, the scene after, and the slid brick where it was.
+    """
+    half = (0.10, 0.05, 0.03)
+    lower = [Box((x, 0.0, 0.03), half, np.pi / 2 + t)
+             for x, t in zip((-0.17, -0.055, 0.06, 0.175), (0.03, -0.02, 0.0, 0.04), strict=True)]
+    front = Box((-0.02, -0.05, 0.09), half, 0.04)
+    back = Box((-0.01, 0.055, 0.09), half, -0.03)
+    slid = Box((0.07, 0.055, 0.09), half, -0.03)
+    before = Scene((Ground(0.0), *lower, front, back))
+    after = Scene((Ground(0.0), *lower, front, slid))
+    return before, after, back
 
 
 def sample_sphere_surface(sphere: Sphere, n: int, rng: np.random.Generator):

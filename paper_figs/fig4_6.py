@@ -7,7 +7,8 @@ first and better than OctoMap. Real data are not available, so the pile here is 
 (`paper_figs._analytic_scenes.box_pile`: eight 0.20 x 0.10 x 0.06 m bricks on the ground, ray
 cast exactly) and the truth is the exact signed distance of the scene after the lift. Compared:
 
-- *dynamic*: our map, with the 2.5D free-space removal test (`FusionConfig(remove=True)`);
+- *dynamic*: our map, with the 2.5D free-space removal test, its tolerance from the frames'
+  noise (`gpis_jax.sensor_margins`: the frames are exact, so its 2 mm floor);
 - *static*: the same fusion without removal, as GPisMap (points are only ever merged/added);
 - *fresh*: a map of the after-lift frames alone (the thesis' "GPisMap fed step 2");
 - *OctoMap*: `pyoctomap` with leaf 0.03 m and ray-cast free-space updates
@@ -19,6 +20,17 @@ remaining surfaces (probes at -1, 0, +1 cm along the true normal of visible surf
 and at the lifted brick's place, and the share of probes on the lifted brick (its faces away
 from any remaining surface by > 2 cm) still read as surface after one and after two frames:
 |d| < 1 cm for the GPIS maps, an occupied voxel for OctoMap (GPisMap, i.e. *static*: 100 %).
+
+**Removal trials** (the issue's complete-removal targets): the share of the moved brick's
+probes read as surface after one and two frames, among the probes those frames showed to be
+free space (the exact after-frame's ray at a probe's pixel passes behind it: a frame removes
+only what it sees), and the largest share of the static surface
+(mapped points more than 1 cm from the moved brick's old box) that one frame's test removes, for
+the dynamic map with the sensor's tolerance and with `FusionConfig`'s fixed default (1 cm + 1 %
+of the depth), on this scene and on a second one not used to choose anything
+(`paper_figs._analytic_scenes.slide_pile`: another layout, a brick slid rather than lifted),
+with exact frames and with the D435 noise model (`scenes.depth_sigma`, σ = 1 mm + 0.01 z²,
+1 mm steps; no dropouts) on every frame, the tolerance then `sensor_margins(0.001, 0.01)`.
 """
 
 from __future__ import annotations
@@ -34,9 +46,21 @@ import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gpis_jax import ClassicField, FusionConfig, Matern32, create_map, integrate, query_map  # noqa: E402
+from gpis_jax import (  # noqa: E402
+    ClassicField,
+    FusionConfig,
+    Matern32,
+    create_map,
+    free_space_test,
+    integrate,
+    nearest_surface,
+    query_map,
+    sensor_margins,
+)
 from optional_extras import require  # noqa: E402
 from paper_figs._analytic_scenes import (  # noqa: E402
+    Scene,
+    add_depth_noise,
     box_pile,
     camera_rays,
     intrinsics,
@@ -44,6 +68,7 @@ from paper_figs._analytic_scenes import (  # noqa: E402
     render_depth,
     sample_box_surface,
     sdf,
+    slide_pile,
 )
 from paper_figs.registry import Row  # noqa: E402
 
@@ -60,12 +85,57 @@ SETTINGS = {
 }
 
 
-def frames(scene, eyes, K, shape):
+EXACT = FusionConfig(**sensor_margins(0.0, 0.0))  # exact frames: the 2 mm floor
+D435_SIGMA = (0.001, 0.01)  # scenes.D435: sigma_0 (m), sigma_z2 (1/m)
+
+
+def frames(scene, eyes, K, shape, noise_seed=None):
+    """Depth frames of `scene` from `eyes`; with `noise_seed`, D435 noise on each (module
+    docstring)."""
+    rng = None if noise_seed is None else np.random.default_rng(noise_seed)
     out = []
     for eye in eyes:
         T = look_at(eye, TARGET)
-        out.append((render_depth(scene, K, shape, T), T))
+        depth = render_depth(scene, K, shape, T)
+        if rng is not None:
+            sigma = D435_SIGMA[0] + D435_SIGMA[1] * depth * depth
+            depth = np.round(add_depth_noise(depth, sigma, rng) / 0.001) * 0.001
+        out.append((depth, T))
     return out
+
+
+def removal_trial(before, after_scene, moved, K, shape, config, noise_seed, n):
+    """Per after-frame, the share of the moved brick's probes read as surface among those the
+    after-frames so far showed to be free space (their exact depth passes behind the probe),
+    and the largest share of static mapped points one after-frame's removal test flags (module
+    docstring)."""
+    init = frames(before, INIT_EYES, K, shape, noise_seed)
+    exact = frames(after_scene, AFTER_EYES, K, shape)
+    after = exact if noise_seed is None else frames(after_scene, AFTER_EYES, K, shape,
+                                                     noise_seed + 1)
+    _, lifted = probes(after_scene, exact, moved, K, np.random.default_rng(0), n)
+    m = new_map()
+    for depth, T in init:
+        m, _ = integrate(m, depth, K, T, config=config)
+    seen = np.asarray(m.points)[np.asarray(m.valid)]
+    lifted = lifted[require("scipy.spatial").cKDTree(seen).query(lifted)[0] < float(m.leaf)]
+    brick = Scene((moved,))
+    shown = np.zeros(len(lifted), bool)
+    shares, static_share = [], 0.0
+    for (depth, T), (truth, _) in zip(after, exact, strict=True):
+        static = np.asarray(m.valid) & (sdf(brick, np.asarray(m.points)) > 0.01)
+        flagged = free_space_test(
+            m.points, static, depth, K, T, margin=config.margin, relative=config.relative,
+            quadratic=config.quadratic, window=config.window, min_depth=config.min_depth,
+            max_depth=config.max_depth,
+        )
+        static_share = max(static_share, float(np.sum(flagged) / max(np.sum(static), 1)))
+        m, _ = integrate(m, depth, K, T, config=config)
+        shown |= np.asarray(free_space_test(lifted, np.ones(len(lifted), bool), truth, K, T,
+                                            margin=0.0, relative=0.0, window=0))
+        read = np.abs(gpis_distance(m, lifted[shown])) < SURFACE_TOL
+        shares.append((float(np.mean(read)) if shown.any() else 0.0, int(shown.sum())))
+    return shares, static_share, len(lifted)
 
 
 def new_map():
@@ -129,6 +199,42 @@ class OctoMapBaseline:
         return ndi.map_coordinates(grid, coords, order=1, mode="nearest")
 
 
+METRIC_OFFSETS = (-0.02, -0.01, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5)
+
+
+def metric_rows(m, scene, rng, n):
+    """The metric distance of the mapped pile (`gpis_jax.nearest_surface` over the known ground
+    `z = 0`) and the classic field, against the exact signed distance, at probes offset along
+    the true normal of `n` mapped points (the issue's targets: 5 mm within 5 cm, 10 % of the
+    distance to 0.5 m)."""
+    pts = np.asarray(m.points)[np.asarray(m.valid)]
+    p = pts[rng.choice(len(pts), size=min(n, len(pts)), replace=False)]
+    eps = 1e-6
+    grad = np.stack(
+        [(sdf(scene, p + eps * e) - sdf(scene, p - eps * e)) / (2 * eps) for e in np.eye(3)], 1
+    )
+    normal = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    rows = []
+    for off in METRIC_OFFSETS:
+        x = p + off * normal
+        truth = sdf(scene, x)
+        err = np.abs(np.asarray(nearest_surface(m, x, ground_z=0.0).distance) - truth)
+        inside = np.all((x > LOWER) & (x < UPPER), axis=1)
+        field = np.abs(gpis_distance(m, x[inside]) - truth[inside]) if inside.any() else None
+        rel = err / np.maximum(np.abs(truth), 1e-3)
+        rows.append(Row(
+            "metric distance",
+            f"nearest-surface distance error at {100 * off:+.0f} cm (pile, known ground)",
+            "<= 5 mm within 5 cm, <= 10 % of d to 0.5 m (issue)",
+            f"{1e3 * np.mean(err):.1f} mm" + (f" ({100 * np.mean(rel):.2f} % of d)"
+                                              if abs(off) > 0.05 else ""),
+            f"p95 {1e3 * np.quantile(err, 0.95):.1f} mm over {len(p)} probes; the classic "
+            + (f"field errs {1e3 * np.mean(field):.1f} mm at the {inside.sum()} inside the map"
+               if field is not None else "field has no probe inside the map"),
+        ))
+    return rows
+
+
 def probes(scene, after, brick, K, rng, n):
     """Near-surface probes (on surfaces the after frames see, ±1 cm) and lifted-brick probes."""
     pts, nrm = [], []
@@ -170,7 +276,7 @@ def _run(quick: bool, out: Path) -> list[Row]:
     lifted_all = lifted
     truth_near = sdf(after_scene, near)
 
-    configs = {"dynamic": FusionConfig(), "static": FusionConfig(remove=False)}
+    configs = {"dynamic": EXACT, "static": FusionConfig(remove=False)}
     maps, seconds = {}, []
     for name, config in configs.items():
         m = new_map()
@@ -234,7 +340,7 @@ def _run(quick: bool, out: Path) -> list[Row]:
     fig.savefig(out / "fig4_6.png", dpi=120)
     plt.close(fig)
 
-    rows = []
+    rows = metric_rows(maps["static"][0], pile, np.random.default_rng(1), cfg["probes"])
     thesis_err = {
         "dynamic": "insignificant vs GPisMap on step 2 (Fig. 4.6e)",
         "static": "(GPisMap keeps the brick)",
@@ -264,6 +370,34 @@ def _run(quick: bool, out: Path) -> list[Row]:
                 thesis_share[k],
                 f"{100 * one:.0f} % / {100 * two:.0f} %",
                 "after 1 / 2 frames",
+            )
+        )
+    pile_after = (pile, after_scene, brick)
+    trials = {
+        ("Fig. 4.6 pile, lifted", "exact", "sensor"): (pile_after, EXACT, None),
+        ("Fig. 4.6 pile, lifted", "exact", "fixed"): (pile_after, FusionConfig(), None),
+        ("second pile, slid", "exact", "sensor"): (slide_pile(), EXACT, None),
+        ("second pile, slid", "exact", "fixed"): (slide_pile(), FusionConfig(), None),
+        ("Fig. 4.6 pile, lifted", "D435", "sensor"): (
+            pile_after, FusionConfig(**sensor_margins(*D435_SIGMA)), 10),
+        ("Fig. 4.6 pile, lifted", "D435", "fixed"): (pile_after, FusionConfig(), 10),
+        ("second pile, slid", "D435", "sensor"): (
+            slide_pile(), FusionConfig(**sensor_margins(*D435_SIGMA)), 10),
+    }
+    for (scene_name, frames_kind, tol), ((before, after_s, moved), config, seed) in trials.items():
+        ((one, n_one), (two, n_two)), static_share, n_probes = removal_trial(
+            before, after_s, moved, K, shape, config, seed, cfg["probes"]
+        )
+        tol_text = "sensor's tolerance" if tol == "sensor" else "fixed 1 cm + 1 %"
+        rows.append(
+            Row(
+                "4.6c",
+                f"removal: {scene_name}, {frames_kind} frames, {tol_text}",
+                "goal 0 % after one frame; <= 0.5 % static removed",
+                f"{100 * one:.1f} % / {100 * two:.1f} %",
+                f"of the moved brick's probes the frames showed free ({n_one} / {n_two} of "
+                f"{n_probes}), read as surface after 1 / 2 frames; static surface removed by "
+                f"one frame: at most {100 * static_share:.2f} %",
             )
         )
     rows.append(

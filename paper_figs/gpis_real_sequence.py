@@ -214,6 +214,7 @@ def disagreement(vertices, depth, poses, K, gate: float = 0.05) -> np.ndarray:
 
 
 def run(quick: bool, out: Path) -> list[Row]:
+    from scipy.spatial import cKDTree
     from scipy.stats import spearmanr
 
     cfg = SETTINGS[quick]
@@ -235,6 +236,15 @@ def run(quick: bool, out: Path) -> list[Row]:
     lo_q, hi_q = np.quantile(spread[ok], [0.1, 0.9])
     var_low = float(np.median(var_v[ok][spread[ok] <= lo_q]))
     var_high = float(np.median(var_v[ok][spread[ok] >= hi_q]))
+    # The fused measurement noise of the mapped point nearest each vertex: inverse-variance
+    # fusion adds half of each move to it (`gpis_jax.map._fuse`), so it can follow disagreement
+    # where the GP's posterior variance, which says where data are, does not.
+    valid = np.asarray(m.valid)
+    _, nearest = cKDTree(np.asarray(m.points)[valid]).query(verts[ok])
+    noise_v = np.asarray(m.noise)[valid][nearest]
+    rho_noise = float(spearmanr(spread[ok], noise_v).statistic)
+    noise_low = float(np.median(noise_v[spread[ok] <= lo_q]))
+    noise_high = float(np.median(noise_v[spread[ok] >= hi_q]))
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, pts, name in ((axes[0], ours_pts, "ours (GPIS)"), (axes[1], peer_pts, "Open3D TSDF")):
@@ -271,4 +281,10 @@ def run(quick: bool, out: Path) -> list[Row]:
             f"over {int(ok.sum())} mesh vertices seen by >= 2 frames: median variance "
             f"{var_low:.3g} where the frames' depth spread is in its lowest tenth, "
             f"{var_high:.3g} in its highest ({1000 * lo_q:.1f} / {1000 * hi_q:.1f} mm)"),
+        Row("GPIS real sequence", "fused point noise where the frames disagree", "-",
+            f"Spearman rho {rho_noise:+.2f}",
+            f"the measurement noise variance of the mapped point nearest each of the same "
+            f"vertices (GPisMap's fusion adds half of each move to it): median "
+            f"{noise_low:.3g} m^2 in the lowest tenth of the spread, {noise_high:.3g} m^2 in "
+            f"the highest"),
     ]

@@ -76,3 +76,31 @@ def test_gradient_matches_finite_differences_and_is_finite_on_a_point(sphere_map
     np.testing.assert_allclose(np.linalg.norm(g), 1.0, atol=1e-9)  # a distance's gradient
     on = m.points[int(np.flatnonzero(np.asarray(m.valid))[0])]
     assert np.all(np.isfinite(np.asarray(jax.grad(f)(on))))
+
+
+def test_a_known_ground_plane_is_nearer_where_a_kd_tree_over_points_and_plane_says(
+    sphere_map, maybe_jit
+):
+    m = sphere_map
+    pts = np.asarray(m.points)[np.asarray(m.valid)]
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-0.3, 0.3, (300, 3))
+    # and some inside the sphere just above the plane, where the ground is nearer but buried
+    x[:20] = np.c_[rng.uniform(-0.03, 0.03, (20, 2)), rng.uniform(-0.055, -0.045, 20)]
+    ground = -0.06  # through the sphere's lower part (radius 0.1 about the origin)
+    got = maybe_jit(lambda m, x, g: nearest_surface(m, x, ground_z=g))(
+        m, jnp.asarray(x), jnp.asarray(ground)
+    )
+    d_pts, _ = cKDTree(pts).query(x)
+    signed = np.asarray(nearest_surface(m, jnp.asarray(x)).distance)
+    height = x[:, 2] - ground
+    nearer = np.abs(height) < d_pts
+    plane = nearer & ((signed >= 0) | (height < 0))
+    assert 30 < plane.sum() < 270
+    assert np.sum(nearer & ~plane) > 3  # inside the sphere above the plane: the points decide
+    want = np.where(plane, height, signed)
+    np.testing.assert_allclose(np.asarray(got.distance), want, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(got.index)[plane], -2)
+    np.testing.assert_allclose(np.asarray(got.normal)[plane], np.tile([0.0, 0.0, 1.0],
+                                                                       (plane.sum(), 1)))
+    np.testing.assert_allclose(np.asarray(got.point)[plane][:, 2], ground)

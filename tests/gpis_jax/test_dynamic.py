@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scene_fixtures import BRICK, PILE, PILE_VIEW, SHAPE, K, ask, new_map, pile_frames
 
-from gpis_jax.dynamic import free_space_test, ground_fill, virtual_wall
+from gpis_jax.dynamic import free_space_test, ground_fill, sensor_margins, virtual_wall
 from gpis_jax.fusion import FusionConfig, integrate
 from gpis_jax.map import add_points
 from paper_figs._analytic_scenes import Box, Ground, Scene, look_at, render_depth, sdf
@@ -27,7 +27,7 @@ def ground_fill_oracle(T, shape, ground_z, max_depth):
     return out
 
 
-def free_space_oracle(points, depth, T, margin, relative, window, fill=None):
+def free_space_oracle(points, depth, T, margin, relative, window, fill=None, quadratic=0.0):
     """The removal rule, point by point (`fill`: the depth a pixel without a return counts as)."""
     h, w = depth.shape
     ok = np.isfinite(depth) & (depth > 0)
@@ -52,7 +52,7 @@ def free_space_oracle(points, depth, T, margin, relative, window, fill=None):
             for q in cols
         ]
         d = min(patch)
-        out.append(d > 0 and c[2] < d - (margin + relative * d))
+        out.append(d > 0 and c[2] < d - (margin + relative * d + quadratic * d * d))
     return np.array(out)
 
 
@@ -70,6 +70,46 @@ def test_free_space_test_matches_a_pointwise_oracle():
         want = free_space_oracle(points, depth, T, 0.02, 0.01, window) & valid
         np.testing.assert_array_equal(got, want)
         assert 20 < want.sum() < 380
+
+
+def test_a_sensor_tolerance_grows_with_the_square_of_the_depth_as_the_oracle():
+    rng = np.random.default_rng(1)
+    T = look_at((0.1, -0.6, 0.3), (0.0, 0.0, 0.0))
+    depth = np.full(SHAPE, 0.8) + 0.6 * (np.arange(SHAPE[1]) / SHAPE[1])[None, :]  # 0.8-1.4 m
+    points = rng.uniform(-0.5, 0.5, (600, 3)) + np.array([0.0, 0.2, 0.0])
+    tol = sensor_margins(0.001, 0.01, sigmas=2.0, floor=0.002)
+    assert tol == pytest.approx(dict(margin=0.004, relative=0.0, quadratic=0.02))
+    got = free_space_test(points, np.ones(len(points), bool), depth, K, T, window=1, **tol)
+    want = free_space_oracle(points, depth, T, tol["margin"], 0.0, 1, quadratic=0.02)
+    np.testing.assert_array_equal(got, want)
+    # The quadratic term decides some points (between the floor's and the full tolerance).
+    flat = free_space_oracle(points, depth, T, tol["margin"], 0.0, 1)
+    assert np.sum(flat & ~want) > 10
+    with pytest.raises(ValueError, match="non-negative"):
+        sensor_margins(-0.001, 0.01)
+
+
+def test_the_sensor_tolerance_of_exact_frames_removes_the_whole_lifted_brick():
+    """Exact frames: the sensor tolerance is its 2 mm floor, and one frame removes every
+    mapped point of the lifted brick that it shows in free space, where the fixed default
+    (1 cm + 1 % of the depth) keeps the brick's rim against the surfaces behind it."""
+    before, after = pile_frames()
+    rest = PILE.without(BRICK)
+    left = {}
+    for name, config in (("sensor", FusionConfig(**sensor_margins(0.0, 0.0))),
+                         ("default", FusionConfig())):
+        m, _ = integrate(new_map(), before, K, PILE_VIEW, config=config)
+        p = np.asarray(m.points)
+        brick = np.asarray(m.valid) & (np.abs(PILE.primitives[BRICK].sdf(p)) < 1e-6)
+        # the brick's points this view shows in free space (the exact depth passes behind them)
+        seen = np.asarray(free_space_test(m.points, brick, after, K, PILE_VIEW, margin=0.0,
+                                          relative=0.0, window=0))
+        m2, stats = integrate(m, after, K, PILE_VIEW, config=config)
+        p2 = np.asarray(m2.points)[np.asarray(m2.valid)]
+        on_brick = (np.abs(PILE.primitives[BRICK].sdf(p2)) < 1e-6) & (sdf(rest, p2) > 0.004)
+        left[name] = (int(on_brick.sum()), int(seen.sum()), int(stats.removed))
+    assert left["sensor"][0] == 0 and left["sensor"][2] > 0.9 * left["sensor"][1] > 40
+    assert left["default"][0] > 0
 
 
 @pytest.mark.parametrize("jit", [False, True])
