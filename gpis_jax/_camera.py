@@ -20,14 +20,19 @@ def _is_concrete(x) -> bool:
 
 
 def check_intrinsics(K: ArrayLike, dtype) -> Float[Array, "3 3"]:
-    """`K` as a `(3, 3)` array of `dtype`; a clear error for a wrong shape or bad focal lengths."""
+    """`K` as a `(3, 3)` array of `dtype`; a clear error for a wrong shape or bad focal lengths
+    (eagerly for a concrete `K`; at run time through `equinox.error_if` for a traced one, so
+    that `fx <= 0` does not mirror or empty a frame under `jit`)."""
     if np.shape(K) != (3, 3):
         raise ValueError(f"intrinsics K must have shape (3, 3), got {np.shape(K)}")
     if _is_concrete(K):
         k = np.asarray(K, np.float64)
         if not (np.all(np.isfinite(k)) and k[0, 0] > 0 and k[1, 1] > 0):
             raise ValueError(f"intrinsics K must be finite with fx, fy > 0, got\n{k}")
-    return jnp.asarray(K, dtype)
+        return jnp.asarray(K, dtype)
+    K = jnp.asarray(K, dtype)
+    bad = ~jnp.all(jnp.isfinite(K)) | (K[0, 0] <= 0) | (K[1, 1] <= 0)
+    return eqx.error_if(K, bad, "intrinsics K must be finite with fx, fy > 0")
 
 
 def _rigid_error(T):

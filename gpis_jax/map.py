@@ -118,10 +118,10 @@ class GPISMap(eqx.Module):
     - `cluster_slot` `int32[Cx, Cy, Cz]`, `slot_cell` `int32[C]`: cell to pool slot and back.
     - `clusters`: the fitted GPs (`ClusterGP`, a leading `C` axis), one per pool slot.
     - `dirty` `bool[Cx, Cy, Cz]`: clusters awaiting a refit (none after a public update).
-    - `dropped` `int32[]`: points lost so far for want of a free point slot or for lying
-      outside the grid; `pool_overflow` `int32[]`: clusters that found no pool slot;
-      `cluster_overflow` `int32[]`: refitted clusters whose box held more than
-      `cluster_points` points (the farthest were left out).
+    - `dropped` `int32[]`: points lost so far for want of a free point slot, for lying
+      outside the grid or for a non-finite value or non-positive noise; `pool_overflow`
+      `int32[]`: clusters that found no pool slot; `cluster_overflow` `int32[]`: refitted
+      clusters whose box held more than `cluster_points` points (the farthest were left out).
     - static: `grid` (cells per axis), `leaf_per_cell` (even), `cluster_points`,
       `refit_batch`, `query_block`.
     """
@@ -424,7 +424,8 @@ def insert_points(
     mean would not belong to the point kept). It then merges with the voxel's mapped point by
     `_fuse` (both real), replaces it (a real measurement over a virtual point, or virtual over
     virtual), leaves it (virtual over real), or takes a free point slot. Points outside the
-    grid and points finding no free slot are counted in `dropped`. A fusion that would move
+    grid, points with a non-finite value or a noise variance that is not positive, and points
+    finding no free slot are counted in `dropped`. A fusion that would move
     the point by at most `min_move` (metres), turn its normal by at most `min_move / leaf`
     radians and change its noise variances by at most the fraction `min_change` is skipped:
     the point and its clusters stay as they are, so that re-observing a converged surface
@@ -444,10 +445,10 @@ def insert_points(
         if a.shape != (p_count,):
             raise ValueError(f"{name} must have shape ({p_count},), got {a.shape}")
     finite = jnp.all(jnp.isfinite(x) & jnp.isfinite(n), -1) & jnp.isfinite(s) & jnp.isfinite(g)
-    ok = ok & finite & (s > 0) & (g > 0)
+    usable = finite & (s > 0) & (g > 0)
     coords, inside = _voxel_coords(m, x)
-    outside = ok & ~inside
-    ok = ok & inside
+    outside = ok & ~(usable & inside)  # counted in `dropped`, not lost silently
+    ok = ok & usable & inside
     size = m.voxel_index.size
     key = jnp.where(ok, _flat(m.voxel_index.shape, coords), size)  # size: dropped by scatters
     # Priority inside a voxel: real before virtual, then nearest to the voxel centre; ties to

@@ -154,7 +154,7 @@ def test_bad_pixels_are_masked_and_empty_frames_change_nothing():
         np.testing.assert_array_equal(m3.clusters.alpha, m.clusters.alpha)
 
 
-def test_non_finite_pose_is_a_clear_error_eagerly_and_under_jit():
+def test_bad_poses_and_intrinsics_are_clear_errors_eagerly_and_under_jit():
     (depth, T), *_ = sphere_frames()
     bad = T.copy()
     bad[0, 3] = np.nan
@@ -181,6 +181,13 @@ def test_non_finite_pose_is_a_clear_error_eagerly_and_under_jit():
         integrate(m, depth[0], K, T)
     with pytest.raises(ValueError, match="fx, fy > 0"):
         integrate(m, depth, np.zeros((3, 3)), T)
+    mirrored_k = np.array(K, float)
+    mirrored_k[0, 0] *= -1
+    for bad_k in (mirrored_k, np.zeros((3, 3))):  # traced: a run-time error, not a mirror
+        with pytest.raises(Exception, match="fx, fy > 0"):
+            jax.block_until_ready(
+                jax.jit(lambda m, k: integrate(m, depth, k, T)[0].points)(m, jnp.asarray(bad_k))
+            )
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])

@@ -332,10 +332,12 @@ def test_capacities_overflow_is_counted_not_silent():
         m = add(m, p[part], n[part], *noise_of(P_ROWS, rng))
     assert int(m.num_points) == 512 and int(m.dropped) == 5 * P_ROWS - 512
     assert int(m.cluster_overflow) > 0  # boxes of 512 voxels, 24 training points each
-    out = np.array([[0.5, 0.0, 0.0], [np.nan, 0.0, 0.0]])
-    m = add(m, out, np.array([[0.0, 0.0, 1.0]] * 2), np.array([1e-3] * 2),
-            np.array([1e-2] * 2))
-    assert int(m.dropped) == 5 * P_ROWS - 512 + 1  # the NaN row is invalid, not dropped
+    # outside the grid, a NaN position, a negative and a zero noise variance: all four
+    # rows are marked valid and none can be mapped, so each is counted
+    out = np.array([[0.5, 0.0, 0.0], [np.nan, 0.0, 0.0], [0.0, 0.0, 0.01], [0.0, 0.01, 0.0]])
+    m = add(m, out, np.array([[0.0, 0.0, 1.0]] * 4), np.array([1e-3, 1e-3, -1e-3, 1e-3]),
+            np.array([1e-2, 1e-2, 1e-2, 0.0]))
+    assert int(m.dropped) == 5 * P_ROWS - 512 + 4
     s = ask(m, p[:Q_ROWS])
     assert np.all(np.isfinite(s.distance)) and np.all(np.isfinite(s.variance))
 
