@@ -97,7 +97,10 @@ class EpisodeSpec(eqx.Module):
     a brick under another that no frame read otherwise fails the same pick cycle after
     cycle); `predict_grasp` (static, default False: off): the belief holds only the bricks
     the magnet aimed at them is predicted to lift, the believed boxes taken as the world
-    (`nbv.select.liftable`, with `grasp`'s tolerances), for the planner and the pick alike.
+    (`nbv.select.liftable`, with `grasp`'s tolerances), for the planner and the pick alike;
+    `pick_covered` (static, default True): when every brick in reach is covered (by a
+    believed brick or, with `cover_margin`, by the map), the highest is picked anyway; False:
+    none is, and the cycle only looks (pick status `ALL_COVERED`).
     """
 
     grid: GroundGrid
@@ -130,6 +133,7 @@ class EpisodeSpec(eqx.Module):
     cover_margin: float | None = eqx.field(static=True, default=0.1)
     aim_memory: float | None = eqx.field(static=True, default=None)
     predict_grasp: bool = eqx.field(static=True, default=False)
+    pick_covered: bool = eqx.field(static=True, default=True)
 
 
 def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:

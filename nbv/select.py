@@ -122,10 +122,12 @@ def choose_brick(
     robot: RobotSpec,
     view: MapView | None = None,
     cover_margin: float | Array | None = 0.1,
+    fallback: bool = True,
 ) -> BrickChoice:
     """The highest known brick within reach of base `pose` (the pick-order rule of Fig. 4.3c)
     that no known brick rests on; the highest covered one only if every brick in reach is
-    covered (`nbv.utility.covered_bricks`; without footprints in `bricks`, none is).
+    covered (`nbv.utility.covered_bricks`; without footprints in `bricks`, none is) and
+    `fallback` (static) is True; with it False, no brick then (status `ALL_COVERED`).
 
     With a map `view` and a `cover_margin` (m; None: no map test), a brick is covered too
     where the map's top surface at its believed top-face centre (`aim_points`, where the
@@ -146,6 +148,10 @@ def choose_brick(
     pool = jnp.where(jnp.any(free), free, ok)
     index = jnp.argmax(jnp.where(pool, bricks.position[:, 2], -jnp.inf))
     code = jnp.where(any_ok, status.OK, status.NO_REACHABLE_BRICK).astype(jnp.int32)
+    if not fallback:
+        covered_only = any_ok & ~jnp.any(free)
+        code = jnp.where(covered_only, status.ALL_COVERED, code).astype(jnp.int32)
+        any_ok = any_ok & ~covered_only
     return BrickChoice(jnp.where(any_ok, index, -1).astype(jnp.int32), any_ok, code)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "ALL_COVERED",
     "ALL_FAILED",
     "EMPTY_MAP",
     "NO_CANDIDATE",
@@ -24,6 +25,7 @@ EMPTY_MAP = 1  # no mapped pile surface: no contour, so no candidate
 NO_CANDIDATE = 2  # candidates exist but every base pose is inside an obstacle zone or off the grid
 NO_REACHABLE_BRICK = 3  # no known brick within the arm's reach from the chosen base pose
 ALL_FAILED = 4  # every remaining candidate is next to a view where a pick failed
+ALL_COVERED = 5  # every brick in reach lies under another (and covered ones are not picked)
 
 REASONS = (
     "ok",
@@ -31,6 +33,7 @@ REASONS = (
     "no candidate outside obstacles",
     "no reachable brick",
     "every candidate next to a failed pick",
+    "every brick in reach covered",
 )
 
 

@@ -183,11 +183,18 @@ def test_liftable_leaves_out_a_brick_under_one_the_magnet_meets_off_centre():
     )
     fallback = choose_brick(pose, bricks, ROBOT)
     assert bool(fallback.valid) and int(fallback.index) == 0
+    # without the fallback the covered green one is not picked either: the cycle only looks
+    strict = jax.jit(lambda b: choose_brick(pose, b, ROBOT, fallback=False))(bricks)
+    assert not bool(strict.valid) and int(strict.index) == -1
+    assert int(strict.status) == status.ALL_COVERED
+    # an uncovered brick in reach is picked all the same
+    alone = eqx.tree_at(lambda b: b.valid, bricks, jnp.asarray([True, False]))
+    strict = choose_brick(pose, alone, ROBOT, fallback=False)
+    assert int(strict.index) == 0 and int(strict.status) == status.OK
     kept = jax.jit(lambda b: liftable(b, GraspSpec()))(bricks)
     np.testing.assert_array_equal(np.asarray(kept.valid), [False, True])  # the long one stays
     predicted = choose_brick(pose, kept, ROBOT)
     assert not bool(predicted.valid) and int(predicted.index) == -1
     # the long brick gone: the green one is predicted to lift again
-    alone = eqx.tree_at(lambda b: b.valid, bricks, jnp.asarray([True, False]))
     np.testing.assert_array_equal(np.asarray(liftable(alone, GraspSpec()).valid), [True, False])
     assert liftable(bricks, None) is bricks
