@@ -191,7 +191,8 @@ def sensor_margins(
 
     **Returns:** the keywords `margin`, `relative` and `quadratic` of `free_space_test` and of
     `gpis_jax.FusionConfig`, e.g. `FusionConfig(**sensor_margins(0.001, 0.01))` for the D435
-    model (2.5 cm at 0.8 m), `sensor_margins(0, 0)` for exact frames (the 2 mm floor).
+    model (1.7 cm at 0.8 m, 8.4 cm at 2 m), `sensor_margins(0, 0)` for exact frames (the 2 mm
+    floor).
     """
     if min(sigma_0, sigma_z2, sigmas, floor) < 0:
         raise ValueError(
