@@ -45,6 +45,8 @@ def parse_args(argv=None):
                         "default: query_map's own)")
     parser.add_argument("--refit-batch", type=int, default=128,
                         help="clusters refitted together (create_map's refit_batch)")
+    parser.add_argument("--nearest-queries", type=int, default=10**5,
+                        help="queries of nearest_surface against scipy's cKDTree")
     parser.add_argument("--no-octomap", action="store_true")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     return parser.parse_args(argv)
@@ -271,6 +273,56 @@ def bench_queries(args, m, n_queries):
     return row
 
 
+def bench_nearest(args, m, n_queries):
+    """`gpis_jax.nearest_surface` (brute force over the point slots, in chunks) against scipy's
+    `cKDTree` (built on the map's points, then queried) on the same queries near the pile;
+    the distances are checked equal before timing. Both times include no transfer: the queries
+    are device-resident for ours and numpy for the peer (the tree's build is timed apart)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from gpis_jax import nearest_surface
+
+    rng = np.random.default_rng(1)
+    valid = np.asarray(m.valid)
+    points = np.asarray(m.points)[valid]
+    near = points[rng.integers(0, len(points), n_queries)] + rng.normal(0, 0.05, (n_queries, 3))
+    x = jax.device_put(jnp.asarray(near, m.dtype))
+    run = jax.jit(lambda m, x: nearest_surface(m, x).distance)
+    out = jax.block_until_ready(run(m, x))  # compiles
+    start = time.perf_counter()
+    tree = cKDTree(points.astype(np.float64))
+    build = time.perf_counter() - start
+    want, _ = tree.query(near)
+    tol = 1e-5 if m.dtype == jnp.float32 else 1e-10
+    np.testing.assert_allclose(np.abs(np.asarray(out, np.float64)), want, atol=tol, rtol=1e-4)
+    ours, peer = [], []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(run(m, x))
+        ours.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        tree.query(near)
+        peer.append(time.perf_counter() - start)
+    row = {
+        "queries": n_queries,
+        "points": int(len(points)),
+        "slots": int(m.max_points),
+        "ours_ms": 1e3 * float(np.median(ours)),
+        "ckdtree_query_ms": 1e3 * float(np.median(peer)),
+        "ckdtree_build_ms": 1e3 * build,
+    }
+    print(
+        f"nearest surface: {n_queries} queries over {row['points']} points ({row['slots']} "
+        f"slots) in {row['ours_ms']:.1f} ms; scipy cKDTree {row['ckdtree_query_ms']:.1f} ms "
+        f"(build {row['ckdtree_build_ms']:.1f} ms)",
+        flush=True,
+    )
+    return row
+
+
 def main(argv=None):
     args = parse_args(argv)
     _machine.use_platform(args.device)
@@ -289,8 +341,9 @@ def main(argv=None):
     print(f"dtype: {jnp.dtype(dtype).name}\n")
     fusion, m = bench_fusion(args, dtype, width, height)
     queries = bench_queries(args, m, n_queries)
+    nearest = bench_nearest(args, m, args.nearest_queries)
     results = {"machine": info, "dtype": jnp.dtype(dtype).name, "fusion": fusion,
-               "queries": queries}
+               "queries": queries, "nearest": nearest}
     _machine.write_json(args.json, results)
     return results
 
