@@ -9,9 +9,9 @@ about half the sample spacing at the surface and by a vanishing share far from i
     d̂(x) = sign(n_p · (x - p)) |x - p|,   p = argmin_{valid p_i} |x - p_i|
 
 with `n_p` the point's (outward, camera-facing) normal. Exact nearest neighbours by brute
-force, in chunks of queries (`chunk`) against every point slot (invalid slots masked): pure,
-jit- and vmap-able, `O(Q N)` work. The sign is that of the nearest point's side, which is
-wrong behind thin structures seen from one side only.
+force, in chunks of queries (`chunk`) against the valid point slots (packed to the front, in
+blocks up to their count): pure, jit- and vmap-able, `O(Q N_valid)` work. The sign is that of
+the nearest point's side, which is wrong behind thin structures seen from one side only.
 
 *A known ground plane* (`ground_z`, as `gpis_jax.FusionConfig.ground_z`): a scene standing on
 the plane `z = ground_z` has surface beyond the mapped box too, where the map holds no point
@@ -28,11 +28,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from gpis_jax.map import GPISMap
 
 __all__ = ["NearestSurface", "nearest_surface"]
+
+_POINT_BLOCK = 4096  # point slots compared with a chunk of queries at a time
 
 
 class NearestSurface(NamedTuple):
@@ -58,7 +61,7 @@ def nearest_surface(
     docstring).
 
     **Arguments:** `m`, the map; `x` `float[Q, 3]` world points; `chunk` (static) queries per
-    step (memory: `chunk · max_points` distances); `ground_z`: the height of a known ground
+    step (memory: `chunk · 4096` distances); `ground_z`: the height of a known ground
     plane (world z, metres; traced), which then counts as surface (module docstring); None:
     the fused points alone.
 
@@ -71,15 +74,40 @@ def nearest_surface(
     pad = (-q) % chunk
     xs = jnp.concatenate([x, jnp.zeros((pad, 3), x.dtype)]).reshape(-1, chunk, 3)
     points, normals, valid = m.points, m.normals, m.valid
+    # The search runs over the valid slots only, packed to the front (in slot order, so ties go
+    # to the lowest slot as an argmin over all slots would), block by block up to their count;
+    # it only picks indices, so it sees no gradient and the distance is recomputed below.
+    order = jnp.argsort(~valid, stable=True).astype(jnp.int32)
+    n_valid = jnp.sum(valid, dtype=jnp.int32)
+    block = min(_POINT_BLOCK, m.max_points)
+    n_pad = -(-m.max_points // block) * block
+    packed = jnp.concatenate(
+        [lax.stop_gradient(points)[order], jnp.zeros((n_pad - m.max_points, 3), points.dtype)]
+    )
 
     def step(xb):
-        d2 = jnp.sum((xb[:, None, :] - points[None, :, :]) ** 2, axis=-1)
-        d2 = jnp.where(valid[None, :], d2, jnp.inf)
-        i = jnp.argmin(d2, axis=1)
-        return i, d2[jnp.arange(xb.shape[0]), i]
+        xb = lax.stop_gradient(xb)
+        rows = jnp.arange(xb.shape[0])
 
-    index, d2 = jax.lax.map(step, xs)
-    index, d2 = index.reshape(-1)[:q], d2.reshape(-1)[:q]
+        def body(carry):
+            j, best, arg = carry
+            pts = lax.dynamic_slice(packed, (j * block, jnp.zeros((), jnp.int32)), (block, 3))
+            d2 = jnp.sum((xb[:, None, :] - pts[None, :, :]) ** 2, axis=-1)
+            live = j * block + jnp.arange(block) < n_valid
+            d2 = jnp.where(live[None, :], d2, jnp.inf)
+            k = jnp.argmin(d2, axis=1).astype(jnp.int32)
+            dk = d2[rows, k]
+            better = dk < best
+            return j + 1, jnp.where(better, dk, best), jnp.where(better, j * block + k, arg)
+
+        init = (jnp.zeros((), jnp.int32), jnp.full(xb.shape[0], jnp.inf, xb.dtype),
+                jnp.zeros(xb.shape[0], jnp.int32))
+        _, best, arg = lax.while_loop(lambda c: c[0] * block < n_valid, body, init)
+        return order[arg], best
+
+    index, best = jax.lax.map(step, xs)
+    index, best = index.reshape(-1)[:q], best.reshape(-1)[:q]
+    d2 = jnp.where(jnp.isfinite(best), jnp.sum((x - points[index]) ** 2, axis=-1), jnp.inf)
     found = jnp.isfinite(d2)
     p = jnp.where(found[:, None], points[index], 0.0)
     n = jnp.where(found[:, None], normals[index], 0.0)
