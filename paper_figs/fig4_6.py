@@ -29,8 +29,9 @@ only what it sees), and the largest share of the static surface
 the dynamic map with the sensor's tolerance and with `FusionConfig`'s fixed default (1 cm + 1 %
 of the depth), on this scene and on a second one not used to choose anything
 (`paper_figs._analytic_scenes.slide_pile`: another layout, a brick slid rather than lifted),
-with exact frames and with the D435 noise model (`scenes.depth_sigma`, σ = 1 mm + 0.01 z²,
-1 mm steps; no dropouts) on every frame, the tolerance then `sensor_margins(0.001, 0.01)`.
+with exact frames and with `scenes.D435`'s depth noise (`scenes.depth_sigma`, σ = 1 mm +
+0.01 z², its 1 mm steps; no dropouts) on every frame, the tolerance then `sensor_margins` of
+the same model.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ from paper_figs._analytic_scenes import (  # noqa: E402
     slide_pile,
 )
 from paper_figs.registry import Row  # noqa: E402
+from scenes import D435, depth_sigma  # noqa: E402
 
 TITLE = "Fig. 4.6 analog: dynamic GPIS vs static fusion vs OctoMap after a brick is lifted"
 LOWER, UPPER = np.array([-0.42, -0.3, -0.06]), np.array([0.42, 0.3, 0.22])
@@ -86,7 +88,7 @@ SETTINGS = {
 
 
 EXACT = FusionConfig(**sensor_margins(0.0, 0.0))  # exact frames: the 2 mm floor
-D435_SIGMA = (0.001, 0.01)  # scenes.D435: sigma_0 (m), sigma_z2 (1/m)
+NOISY = FusionConfig(**sensor_margins(D435.sigma_0, D435.sigma_z2))
 
 
 def frames(scene, eyes, K, shape, noise_seed=None):
@@ -98,8 +100,8 @@ def frames(scene, eyes, K, shape, noise_seed=None):
         T = look_at(eye, TARGET)
         depth = render_depth(scene, K, shape, T)
         if rng is not None:
-            sigma = D435_SIGMA[0] + D435_SIGMA[1] * depth * depth
-            depth = np.round(add_depth_noise(depth, sigma, rng) / 0.001) * 0.001
+            noisy = add_depth_noise(depth, depth_sigma(D435, depth), rng)
+            depth = np.round(noisy / D435.quantum) * D435.quantum
         out.append((depth, T))
     return out
 
@@ -209,11 +211,7 @@ def metric_rows(m, scene, rng, n):
     distance to 0.5 m)."""
     pts = np.asarray(m.points)[np.asarray(m.valid)]
     p = pts[rng.choice(len(pts), size=min(n, len(pts)), replace=False)]
-    eps = 1e-6
-    grad = np.stack(
-        [(sdf(scene, p + eps * e) - sdf(scene, p - eps * e)) / (2 * eps) for e in np.eye(3)], 1
-    )
-    normal = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    normal = true_normals(scene, p, 1e-6)
     rows = []
     for off in METRIC_OFFSETS:
         x = p + off * normal
@@ -235,9 +233,17 @@ def metric_rows(m, scene, rng, n):
     return rows
 
 
+def true_normals(scene, p, eps):
+    """Unit gradients of the scene's exact signed distance at `p` (central differences)."""
+    grad = np.stack(
+        [(sdf(scene, p + eps * e) - sdf(scene, p - eps * e)) / (2 * eps) for e in np.eye(3)], 1
+    )
+    return grad / np.linalg.norm(grad, axis=1, keepdims=True)
+
+
 def probes(scene, after, brick, K, rng, n):
     """Near-surface probes (on surfaces the after frames see, ±1 cm) and lifted-brick probes."""
-    pts, nrm = [], []
+    pts = []
     for depth, T in after:
         o, d = camera_rays(K, depth.shape, T)
         ok = depth > 0
@@ -246,11 +252,7 @@ def probes(scene, after, brick, K, rng, n):
         pts.append(p[inside])
     p = np.concatenate(pts)
     p = p[rng.choice(len(p), size=min(n, len(p)), replace=False)]
-    eps = 1e-5
-    grad = np.stack(
-        [(sdf(scene, p + eps * e) - sdf(scene, p - eps * e)) / (2 * eps) for e in np.eye(3)], 1
-    )
-    nrm = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    nrm = true_normals(scene, p, 1e-5)
     near = np.concatenate([p + off * nrm for off in (-0.01, 0.0, 0.01)])
     q, _ = sample_box_surface(brick, 4 * n, rng)
     lifted = q[sdf(scene, q) > 0.02][:n]
@@ -372,17 +374,15 @@ def _run(quick: bool, out: Path) -> list[Row]:
                 "after 1 / 2 frames",
             )
         )
-    pile_after = (pile, after_scene, brick)
+    lift, slide = (pile, after_scene, brick), slide_pile()
     trials = {
-        ("Fig. 4.6 pile, lifted", "exact", "sensor"): (pile_after, EXACT, None),
-        ("Fig. 4.6 pile, lifted", "exact", "fixed"): (pile_after, FusionConfig(), None),
-        ("second pile, slid", "exact", "sensor"): (slide_pile(), EXACT, None),
-        ("second pile, slid", "exact", "fixed"): (slide_pile(), FusionConfig(), None),
-        ("Fig. 4.6 pile, lifted", "D435", "sensor"): (
-            pile_after, FusionConfig(**sensor_margins(*D435_SIGMA)), 10),
-        ("Fig. 4.6 pile, lifted", "D435", "fixed"): (pile_after, FusionConfig(), 10),
-        ("second pile, slid", "D435", "sensor"): (
-            slide_pile(), FusionConfig(**sensor_margins(*D435_SIGMA)), 10),
+        ("Fig. 4.6 pile, lifted", "exact", "sensor"): (lift, EXACT, None),
+        ("Fig. 4.6 pile, lifted", "exact", "fixed"): (lift, FusionConfig(), None),
+        ("second pile, slid", "exact", "sensor"): (slide, EXACT, None),
+        ("second pile, slid", "exact", "fixed"): (slide, FusionConfig(), None),
+        ("Fig. 4.6 pile, lifted", "D435", "sensor"): (lift, NOISY, 10),
+        ("Fig. 4.6 pile, lifted", "D435", "fixed"): (lift, FusionConfig(), 10),
+        ("second pile, slid", "D435", "sensor"): (slide, NOISY, 10),
     }
     for (scene_name, frames_kind, tol), ((before, after_s, moved), config, seed) in trials.items():
         ((one, n_one), (two, n_two)), static_share, n_probes = removal_trial(
