@@ -107,10 +107,10 @@ def nearest_surface(
 
     index, best = jax.lax.map(step, xs)
     index, best = index.reshape(-1)[:q], best.reshape(-1)[:q]
-    d2 = jnp.where(jnp.isfinite(best), jnp.sum((x - points[index]) ** 2, axis=-1), jnp.inf)
-    found = jnp.isfinite(d2)
+    found = jnp.isfinite(best)
     p = jnp.where(found[:, None], points[index], 0.0)
     n = jnp.where(found[:, None], normals[index], 0.0)
+    d2 = jnp.sum((x - p) ** 2, axis=-1)  # the gradient's path (the search had none)
     side = jnp.sum(n * (x - p), axis=-1)
     # double where: a query on a point has distance 0 with a finite gradient
     safe = jnp.where(found & (d2 > 0), d2, 1.0)

@@ -815,8 +815,8 @@ def _select(m: GPISMap, x, blend: int, n_blocks: int, chunk: int):
     """Stage 1 over all queries: sorted by group into blocks, each query's chosen pool slots.
 
     **Returns:** the sort `order`, the pair keys `(Q·blend,)` (a slot, or `_INT_MAX` where no
-    cluster was chosen; in sorted query order), the clusters with data per sorted query and the
-    blocks used."""
+    cluster was chosen; in sorted query order), the clusters with data per sorted query, the
+    blocks used and the blocks the pairs need in stage 2 (one scalar for the host)."""
     b = m.query_block
     keys, _ = _group_keys(m, x)
     order, blk, lane, block_key, used = _block_layout(keys, b, n_blocks)
@@ -825,12 +825,7 @@ def _select(m: GPISMap, x, blend: int, n_blocks: int, chunk: int):
         lambda a: _select_block(m, a[0], a[1], blend), (block_key, xb), batch_size=chunk
     )
     pair_key = jnp.where(ok[blk, lane], slot[blk, lane], _INT_MAX).reshape(-1)
-    return order, pair_key, count[blk, lane], used
-
-
-@eqx.filter_jit
-def _pair_blocks_needed(m: GPISMap, pair_key: Int[Array, " P"]) -> Int[Array, ""]:
-    return _count_blocks(pair_key, m.query_block)
+    return order, pair_key, count[blk, lane], used, _count_blocks(pair_key, b)
 
 
 @eqx.filter_jit
@@ -838,7 +833,7 @@ def _predict_pairs(m: GPISMap, x, selected, blend: int, n_blocks: int, n_pair_bl
                    chunk: int) -> MapSample:
     """Stage 2: the full posterior of every (query, chosen cluster) pair, the pairs sorted by
     cluster into blocks of one cluster each, then blended and put back in query order."""
-    order, pair_key, count, used = selected
+    order, pair_key, count, used, _ = selected
     q, b = x.shape[0], m.query_block
     xs = x[order]
     p = q * blend
@@ -932,7 +927,7 @@ def query_map(
     if traced:
         pair_blocks = pair_bound
     else:
-        need = int(_pair_blocks_needed(m, selected[1]))
+        need = int(selected[4])
         pair_blocks = min(_quarter_octave(need), pair_bound)
     pair_blocks, pair_chunk = _whole(pair_blocks, 8 * chunk)
     return _predict_pairs(m, x, selected, blend, max_blocks, pair_blocks, pair_chunk)
