@@ -159,20 +159,21 @@ def memory_row(m, tree=None, res=0.01, near=0.01):
     from scipy.spatial import cKDTree
 
     from gpis_jax import grid_points, marching_cubes, query_map
+    from optional_extras import require
 
+    o3d = require("open3d")
     lower = np.asarray(m.origin, np.float64)
-    upper = lower + float(m.cell) * np.asarray(m.grid)
-    shape = tuple(int(np.floor((h - lo) / res)) + 1 for lo, h in zip(lower, upper, strict=True))
+    shape = tuple(int(s) for s in np.floor((np.asarray(m.upper) - lower) / res) + 1)
     upper = lower + res * (np.asarray(shape) - 1)
     x = np.asarray(grid_points(lower, upper, shape)).reshape(-1, 3)
     s = query_map(m, x.astype(m.dtype))
     mesh = marching_cubes(np.asarray(s.distance).reshape(shape), lower, upper)
-    tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
     fused = np.asarray(m.points)[np.asarray(m.valid)]
-    gap, _ = cKDTree(fused).query(tri.mean(axis=1))
-    tri = tri[gap <= near]
-    area = 0.5 * float(np.sum(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0],
-                                                      tri[:, 2] - tri[:, 0]), axis=1)))
+    gap, _ = cKDTree(fused).query(vertices[faces].mean(axis=1))
+    area = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces[gap <= near])
+    ).get_surface_area()
     n, c = m.max_points, m.max_clusters
     per_point = sum(a.nbytes for a in (m.points, m.normals, m.noise, m.grad_noise, m.valid,
                                        m.virtual, m.voxel)) / n
