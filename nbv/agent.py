@@ -98,7 +98,7 @@ class EpisodeSpec(eqx.Module):
     cycle); `predict_grasp` (static, default False: off): the belief holds only the bricks
     the magnet aimed at them is predicted to lift, the believed boxes taken as the world
     (`nbv.select.liftable`, with `grasp`'s tolerances), for the planner and the pick alike;
-    `pick_covered` (static, default True): when every brick in reach is covered (by a
+    `covered_fallback` (static, default True): when every brick in reach is covered (by a
     believed brick or, with `cover_margin`, by the map), the highest is picked anyway; False:
     none is, and the cycle only looks (pick status `ALL_COVERED`).
     """
@@ -133,7 +133,7 @@ class EpisodeSpec(eqx.Module):
     cover_margin: float | None = eqx.field(static=True, default=0.1)
     aim_memory: float | None = eqx.field(static=True, default=None)
     predict_grasp: bool = eqx.field(static=True, default=False)
-    pick_covered: bool = eqx.field(static=True, default=True)
+    covered_fallback: bool = eqx.field(static=True, default=True)
 
 
 def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:

@@ -81,7 +81,7 @@ def pick_brick(
     sim = state.sim
     belief = state.belief
     choice = choose_brick(state.pose, belief, robot, view, spec.cover_margin,
-                          spec.pick_covered)
+                          spec.covered_fallback)
     b = jnp.maximum(choice.index, 0)
     world = sensor_world(model, sim)
     reach = brick_reachable(state.pose, BrickBelief(world.position, world.present), robot)
