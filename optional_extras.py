@@ -1,6 +1,6 @@
 """Import an optional extra lazily, with an error that names the extra to install.
 
-Packages import their extras (open3d, pyoctomap, scikit-image, kornia-rs, kornia) inside the
+Packages import their extras (open3d, pyoctomap, scikit-image, kornia-rs, kornia, viser) inside the
 functions that need them, so `import gpis_jax` works on a machine without them::
 
     skimage_measure = require("skimage.measure", extra="pointcloud")
@@ -19,6 +19,8 @@ EXTRA_OF = {
     "kornia_rs": "vision",
     "kornia": "kornia",
     "torch": "kornia",
+    "viser": "viewer",
+    "selenium": "viewer",
 }
 
 

@@ -559,6 +559,7 @@ def run_episodes(
     record: bool = False,
     cycles: int | None = None,
     scan: bool = False,
+    on_cycle: Callable | None = None,
 ) -> EpisodeResult:
     """Run one episode per scene of a batch, `stages.spec.cycles` cycles each.
 
@@ -596,6 +597,10 @@ def run_episodes(
         but one program fuses differently: in the tests (float64) the records agree, while
         the GPIS map's top surface differs in 3 of 1024 cells; in float32 XLA's rounding
         differs too, which the loop's discrete steps can amplify.
+    - `on_cycle`: called on the host as ``on_cycle(0, carry)`` after the first look and as
+        ``on_cycle(t, carry, record, candidates, utility)`` after cycle ``t = 1, 2, ...``
+        (batched `LoopCarry` and the cycle's `CycleRecord`; e.g. `stream.viewer
+        .EpisodeRecorder`, which draws the episode live). Not with `scan`.
 
     **Returns:** an `EpisodeResult`.
     """
@@ -624,6 +629,8 @@ def run_episodes(
             raise ValueError("scan=True needs a pure mapper (the OctoMaps update on the host)")
         if sharding is not None:
             raise ValueError("scan=True runs unsharded; use the stages' loop to shard")
+        if on_cycle is not None:
+            raise ValueError("on_cycle needs the stages' loop (scan=False)")
         episode = _scanned_episode(stages, planner, budget, record)
         maps = _empty_maps(spec, count, dtype, stages.mapper)
         carry, initial, (records, decided, cands, util) = episode(
@@ -640,6 +647,8 @@ def run_episodes(
     ops = _stage_ops(stages, planner, host, host_maps, sharding)
     observed = _place(jnp.zeros(state.obstacles.shape, bool), sharding)
     carry, initial_coverage = _begin(ops, state, maps, observed, sensor_key, choice_key)
+    if on_cycle is not None:
+        on_cycle(0, carry)
     records, decisions = [], []
     cands = util = None
     steps = range(budget)
@@ -647,9 +656,11 @@ def run_episodes(
         from tqdm import tqdm
 
         steps = tqdm(steps, desc=f"episode ({method})", unit="cycle", leave=False)
-    for _ in steps:
+    for t in steps:
         carry, rec, (decided, cands, util) = cycle(ops, carry, weights, record)
         records.append(rec)
+        if on_cycle is not None:
+            on_cycle(t + 1, carry, rec, cands, util)
         if record:
             decisions.append(decided)
     return EpisodeResult(

@@ -40,6 +40,7 @@ import numpy as np
 
 from stream.codecs import ColourCodec, DepthCodec, JpegColour, SplitJpeg
 from stream.frames import RGBDFrame
+from stream.link import recv_exact
 from stream.message import decode_frame, encode_frame, pack_message, unpack_message
 from stream.reconstruction import ColouredCloud, reconstruct, subsample
 
@@ -116,22 +117,6 @@ def parse_codec(text: str, kind: str) -> DepthCodec | ColourCodec:
 
 def _remaining(deadline: float) -> float:
     return deadline - time.perf_counter()
-
-
-def _recv_exact(sock: socket.socket, size: int, deadline: float) -> bytes | None:
-    """`size` bytes, or None if the peer closed first; `TimeoutError` at the deadline."""
-    chunks, got = [], 0
-    while got < size:
-        left = _remaining(deadline)
-        if left <= 0:
-            raise TimeoutError("receiver reached its deadline")
-        sock.settimeout(left)
-        chunk = sock.recv(min(size - got, 1 << 20))
-        if not chunk:
-            return None
-        chunks.append(chunk)
-        got += len(chunk)
-    return b"".join(chunks)
 
 
 def _warm_up(frame: RGBDFrame, every: int, with_colour: bool) -> Callable:
@@ -225,7 +210,7 @@ def run_loopback(
             conn, _ = server.accept()
             sockets.append(conn)
             while True:
-                head = _recv_exact(conn, _LENGTH.size, receiver_deadline)
+                head = recv_exact(conn, _LENGTH.size, receiver_deadline)
                 if head is None:
                     break
                 (size,) = _LENGTH.unpack(head)
@@ -233,7 +218,7 @@ def run_loopback(
                     break
                 if size > _MAX_MESSAGE:
                     raise ValueError(f"message of {size} bytes exceeds {_MAX_MESSAGE}")
-                data = _recv_exact(conn, size, receiver_deadline)
+                data = recv_exact(conn, size, receiver_deadline)
                 if data is None:
                     raise ConnectionError("sender closed mid-message")
                 t_recv = time.time_ns()

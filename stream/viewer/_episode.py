@@ -1,0 +1,318 @@
+"""NBV episodes in the viewer: what one cycle of one scene shows (the thesis' Fig. 4.3 in 3D).
+
+`EpisodeRecorder` is `nbv.run_episodes`' ``on_cycle`` callback: after the first look and after
+every cycle it takes a snapshot of one scene of the batch (`snapshot`) and hands it to an
+`OperatorViewer` (live) or keeps it (replay). A snapshot holds only what the robot has: its
+map (the GPIS zero level set, meshed, coloured by the map's variance; the OctoMap methods,
+which have no GPIS, show their top surface), the map's frontier cells, the candidate views
+coloured by utility with the chosen NBV, the base's pose and path, and the bricks it believes
+in; the bricks it picked are drawn at their simulator pose when picked (a display of what
+left the pile, labelled so in the panel).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from stream.viewer._scene import box_pose, quat_from_matrix, ramp
+
+__all__ = ["EpisodeRecorder", "EpisodeSnapshot", "draw_snapshot", "snapshot"]
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSnapshot:
+    """One scene after one cycle (numpy, world frame, metres).
+
+    **Fields:** `cycle` (0: after the first look); `pose` ``(x, y, yaw)`` and `camera`
+    ``T_world_cam`` `(4, 4)` of the base after the cycle; `path` `(P, 3)`, the base positions
+    so far (z 0); `mesh_vertices` `(V, 3)`, `mesh_faces` `(F, 3)`, `mesh_colours` `(V, 3)`
+    uint8 (the map's variance, viridis: dark is certain); `frontier` `(Q, 3)`, frontier cells'
+    surface points; `candidates` `(K, 4, 4)`, the valid candidates' camera poses,
+    `utility` `(K,)` their utilities (NaN for the random planner, which has none) and `chosen`
+    (the index of the chosen NBV among them, -1 none); `belief` `(B, 8, 3)`, the believed
+    bricks' corners; `picked` `(P, 8, 3)`, the bricks picked so far (simulator pose when
+    picked); `fov` ``(vertical field of view rad, aspect)``; `bricks_percent`,
+    `coverage_percent`; `method`.
+    """
+
+    cycle: int
+    pose: np.ndarray
+    camera: np.ndarray
+    path: np.ndarray
+    mesh_vertices: np.ndarray
+    mesh_faces: np.ndarray
+    mesh_colours: np.ndarray
+    frontier: np.ndarray
+    candidates: np.ndarray
+    utility: np.ndarray
+    chosen: int
+    belief: np.ndarray
+    picked: np.ndarray
+    fov: tuple[float, float]
+    bricks_percent: float = 0.0
+    coverage_percent: float = 0.0
+    method: str = "ours"
+
+    def caption(self) -> str:
+        """The panel's text for this snapshot."""
+        return (
+            f"**{self.method}, cycle {self.cycle}:** {len(self.candidates)} candidates"
+            f"{'' if self.chosen < 0 else f' (NBV {self.chosen})'}, {len(self.belief)} believed"
+            f" bricks, {len(self.picked)} picked (drawn at their simulator pose), bricks "
+            f"{self.bricks_percent:.0f} %, map {self.coverage_percent:.0f} %"
+        )
+
+
+def _take(tree, scene: int):
+    import jax
+
+    return jax.tree.map(lambda x: np.asarray(x)[scene], tree)
+
+
+def _corners(position, rotation, extents) -> np.ndarray:
+    bits = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
+    signs = 2.0 * bits - 1.0
+    half = np.asarray(extents, np.float64)[:, None, :] / 2
+    local = signs[None] * half
+    return (np.einsum("bij,bkj->bki", np.asarray(rotation, np.float64), local)
+            + np.asarray(position, np.float64)[:, None, :])
+
+
+def _gpis_mesh(m, lower, upper, resolution: float, chunk: int = 8192):
+    """The zero level set of the GPIS map `m` on a grid of `resolution` in the box, only
+    cells with a cluster queried (elsewhere: empty space), and the variance at its vertices."""
+    import jax.numpy as jnp
+
+    from gpis_jax import grid_points, marching_cubes, query_map
+
+    lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+    shape = tuple(int(np.floor((h - lo) / resolution)) + 1 for lo, h in zip(lower, upper,
+                                                                              strict=True))
+    upper = lower + resolution * (np.asarray(shape) - 1)
+    x = np.asarray(grid_points(lower, upper, shape)).reshape(-1, 3)
+    cells = np.floor((x - np.asarray(m.origin)) / float(m.cell)).astype(int)
+    inside = np.all((cells >= 0) & (cells < np.asarray(m.grid)), axis=1)
+    cells = np.clip(cells, 0, np.asarray(m.grid) - 1)
+    slot = np.asarray(m.cluster_slot)[cells[:, 0], cells[:, 1], cells[:, 2]]
+    ask = np.flatnonzero(inside & (slot >= 0))
+
+    def query(points):
+        d, v = np.empty(len(points)), np.empty(len(points))
+        dtype = np.asarray(m.points).dtype
+        for i in range(0, len(points), chunk):
+            part = points[i : i + chunk]
+            pad = np.zeros((chunk, 3), dtype)
+            pad[: len(part)] = part
+            s = query_map(m, jnp.asarray(pad))
+            d[i : i + len(part)] = np.asarray(s.distance)[: len(part)]
+            v[i : i + len(part)] = np.asarray(s.variance)[: len(part)]
+        return d, v
+
+    distance = np.full(len(x), resolution)
+    if len(ask):
+        distance[ask] = query(x[ask])[0]
+    mesh = marching_cubes(np.nan_to_num(distance.reshape(shape), nan=resolution), lower, upper)
+    if len(mesh.vertices) == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros(0)
+    return mesh.vertices, mesh.faces, query(np.asarray(mesh.vertices, np.float64))[1]
+
+
+def _height_mesh(view):
+    """The map view's top surface as a mesh over the cells with something mapped, and its
+    normalised variance per vertex (the OctoMap methods' map)."""
+    from nbv.grid import cell_centres
+
+    h = np.asarray(view.height)
+    xy = np.asarray(cell_centres(view.grid))
+    rows, cols = h.shape
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    mapped = h > 0
+    quad = mapped[:-1, :-1] & mapped[1:, :-1] & mapped[:-1, 1:] & mapped[1:, 1:]
+    a, b, c, d = (idx[:-1, :-1][quad], idx[1:, :-1][quad], idx[:-1, 1:][quad],
+                  idx[1:, 1:][quad])
+    faces = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)]).astype(np.int32)
+    verts = np.concatenate([xy.reshape(-1, 2), h.reshape(-1, 1)], 1).astype(np.float32)
+    return verts, faces, np.asarray(view.variance).reshape(-1)
+
+
+def snapshot(
+    stages,
+    carry,
+    record=None,
+    candidates=None,
+    utility=None,
+    *,
+    scene: int = 0,
+    cycle: int = 0,
+    path: np.ndarray | None = None,
+    picked: np.ndarray | None = None,
+    method: str = "ours",
+    mesh_resolution: float = 0.05,
+    frontier_share: float = 0.25,
+) -> EpisodeSnapshot:
+    """A snapshot of `scene` of a batched episode (`nbv.run_episodes`' carry after a cycle).
+
+    **Arguments:** `stages` (`nbv.Stages`: model and spec); `carry` (`nbv.LoopCarry`, batched);
+    `record`, `candidates`, `utility` (the cycle's `CycleRecord`, candidates and utility; None
+    after the first look); `scene`; `cycle`; `path` `(P, 3)` and `picked` `(P, 8, 3)` so far;
+    `method`; `mesh_resolution` (m, the GPIS mesh's grid); `frontier_share` (cells whose
+    frontier score is at least this share of the largest are frontier cells).
+    """
+    from nbv.robot import camera_pose
+
+    spec = stages.spec
+    robot = spec.robot
+    state = _take(carry.state, scene)
+    view = _take(carry.view, scene)
+    pose = np.asarray(state.pose, np.float64)
+    cam = np.asarray(camera_pose(pose, robot), np.float64)
+    grid = spec.grid
+    if carry.maps is not None:  # ours: the GPIS map
+        m = _take(carry.maps, scene)
+        lo = np.asarray(grid.origin, np.float64)
+        ext = float(grid.resolution) * np.asarray(grid.shape[::-1], np.float64)
+        top = float(np.max(np.asarray(view.height), initial=0.0))
+        verts, faces, var = _gpis_mesh(m, [lo[0], lo[1], -0.05],
+                                       [lo[0] + ext[0], lo[1] + ext[1], top + 0.15],
+                                       mesh_resolution)
+    else:
+        verts, faces, var = _height_mesh(view)
+    colours = ramp(var)
+    fr = np.asarray(view.frontier)
+    from nbv.grid import cell_centres
+
+    xy = np.asarray(cell_centres(view.grid))
+    on = fr >= frontier_share * max(float(fr.max(initial=0.0)), 1e-12)
+    on &= fr > 0
+    frontier = np.concatenate([xy[on], np.asarray(view.height)[on][:, None]], 1)
+    if candidates is not None:
+        c = _take(candidates, scene)
+        valid = np.asarray(c.valid, bool)
+        poses = np.asarray(c.pose, np.float64)[valid]
+        cams = np.stack([np.asarray(camera_pose(p, robot)) for p in poses]) if len(poses) else (
+            np.zeros((0, 4, 4)))
+        if utility is not None:
+            util = np.asarray(_take(utility, scene).total, np.float64)[valid]
+        else:
+            util = np.full(len(poses), np.nan)
+        nbv = int(np.asarray(record.nbv)[scene]) if record is not None else -1
+        chosen = int(np.sum(valid[:nbv])) if nbv >= 0 and valid[nbv] else -1
+    else:
+        cams, util, chosen = np.zeros((0, 4, 4)), np.zeros(0), -1
+    b = state.belief
+    ok = np.asarray(b.valid, bool)
+    if b.rotation is not None and ok.any():
+        belief = _corners(np.asarray(b.position)[ok], np.asarray(b.rotation)[ok],
+                          np.asarray(b.extents)[ok])
+    else:
+        belief = np.zeros((0, 8, 3))
+    h, w = robot.image_size
+    fov = (2 * float(np.arctan(h / 2 / float(robot.fy))), w / h)
+    path = pose[None, :2] if path is None else path
+    return EpisodeSnapshot(
+        cycle=int(cycle),
+        pose=pose,
+        camera=cam,
+        path=np.concatenate([np.asarray(path)[:, :2], np.zeros((len(path), 1))], 1),
+        mesh_vertices=np.asarray(verts, np.float32),
+        mesh_faces=np.asarray(faces, np.int32),
+        mesh_colours=colours,
+        frontier=frontier.astype(np.float32),
+        candidates=cams,
+        utility=util,
+        chosen=chosen,
+        belief=belief,
+        picked=np.zeros((0, 8, 3)) if picked is None else np.asarray(picked),
+        fov=fov,
+        bricks_percent=0.0 if record is None else float(np.asarray(record.bricks_percent)[scene]),
+        coverage_percent=(0.0 if record is None
+                          else float(np.asarray(record.coverage_percent)[scene])),
+        method=method,
+    )
+
+
+class EpisodeRecorder:
+    """`nbv.run_episodes`' ``on_cycle`` callback: a snapshot of `scene` after the first look
+    and after every cycle, kept in `snapshots` and, with a `viewer`, drawn as it arrives.
+
+    **Arguments:** `stages` (the episode's `nbv.Stages`); `viewer` (an `OperatorViewer` or
+    None); `scene`; `method`; `mesh_resolution`."""
+
+    def __init__(self, stages, viewer=None, *, scene: int = 0, method: str = "ours",
+                 mesh_resolution: float = 0.05):
+        self.stages = stages
+        self.viewer = viewer
+        self.scene = int(scene)
+        self.method = method
+        self.mesh_resolution = float(mesh_resolution)
+        self.snapshots: list[EpisodeSnapshot] = []
+        self._path: list[np.ndarray] = []
+        self._picked: list[np.ndarray] = []
+        self._previous = None
+
+    def __call__(self, cycle: int, carry, record=None, candidates=None, utility=None) -> None:
+        from nbv.sensing import sensor_world
+
+        s = self.scene
+        if record is not None and bool(np.asarray(record.picked)[s]) and self._previous is not None:
+            brick = int(np.asarray(record.brick)[s])
+            sim = _take(self._previous.state.sim, s)
+            world = sensor_world(self.stages.model, sim)
+            self._picked.append(_corners(np.asarray(world.position)[brick][None],
+                                         np.asarray(world.rotation)[brick][None],
+                                         np.asarray(world.extents)[brick][None])[0])
+        self._path.append(np.asarray(carry.state.pose)[s, :2])
+        snap = snapshot(
+            self.stages, carry, record, candidates, utility, scene=s, cycle=cycle,
+            path=np.stack(self._path),
+            picked=np.stack(self._picked) if self._picked else None,
+            method=self.method, mesh_resolution=self.mesh_resolution,
+        )  # fmt: skip
+        self._previous = carry
+        self.snapshots.append(snap)
+        if self.viewer is not None:
+            self.viewer.add_snapshot(snap)
+
+
+def draw_snapshot(scene, snap: EpisodeSnapshot) -> None:
+    """Draw `snap` on a viser scene under ``/episode`` (replacing what was there)."""
+    import trimesh
+
+    scene.remove_by_name("/episode")
+    if len(snap.mesh_faces):
+        mesh = trimesh.Trimesh(snap.mesh_vertices, snap.mesh_faces, process=False)
+        mesh.visual.vertex_colors = np.concatenate(
+            [snap.mesh_colours, np.full((len(snap.mesh_colours), 1), 255, np.uint8)], 1)
+        scene.add_mesh_trimesh("/episode/map", mesh)
+    if len(snap.frontier):
+        scene.add_point_cloud("/episode/frontier", snap.frontier, (255, 60, 200),
+                              point_size=0.04, point_shape="circle")
+    colours = ramp(snap.utility, cmap="plasma")
+    fov, aspect = snap.fov
+    for k, T in enumerate(snap.candidates):
+        chosen = k == snap.chosen
+        scene.add_camera_frustum(
+            f"/episode/candidates/c{k}", fov=fov, aspect=aspect, scale=0.25 if chosen else 0.12,
+            color=(255, 0, 0) if chosen else tuple(int(v) for v in colours[k]),
+            wxyz=quat_from_matrix(T[:3, :3]), position=T[:3, 3],
+            thickness=0.012 if chosen else 0.005,
+        )  # fmt: skip
+    x, y, yaw = snap.pose
+    scene.add_frame("/episode/robot", axes_length=0.3, axes_radius=0.015,
+                    wxyz=(np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)), position=(x, y, 0.0))
+    scene.add_cylinder("/episode/robot/base", radius=0.4, height=0.05, color=(120, 120, 120),
+                       wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 0.025), opacity=0.6)
+    if len(snap.path) > 1:
+        seg = np.stack([snap.path[:-1], snap.path[1:]], 1) + np.array([0, 0, 0.01])
+        scene.add_line_segments("/episode/path", seg.astype(np.float32), (20, 20, 20),
+                                thickness=0.02)
+    for i, corners in enumerate(snap.belief):
+        centre, wxyz, dims = box_pose(corners)
+        scene.add_box(f"/episode/belief/b{i}", color=(30, 144, 255), dimensions=dims,
+                      wxyz=wxyz, position=centre, wireframe=True)
+    for i, corners in enumerate(snap.picked):
+        centre, wxyz, dims = box_pose(corners)
+        scene.add_box(f"/episode/picked/p{i}", color=(50, 205, 50), dimensions=dims,
+                      wxyz=wxyz, position=centre, opacity=0.3)
