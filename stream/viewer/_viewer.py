@@ -23,7 +23,7 @@ __all__ = ["OperatorViewer", "StreamReceiver"]
 log = logging.getLogger("stream.viewer")
 
 _MONO = (90, 160, 230)  # a mono-coloured cloud's colour (MC-PC)
-_SELECTED = (255, 215, 0)
+_SELECTED = (255, 0, 255)  # a selected box: magenta, unlike the class colours
 
 
 def _edges(corners: np.ndarray, colours) -> tuple[np.ndarray, np.ndarray]:
@@ -63,8 +63,9 @@ class OperatorViewer:
 
     What it draws arrives on the stream (`StreamReceiver`, started with `stream_port`): each
     frame's reconstructed cloud and System 2's boxes from the frame's annotations, under
-    ``/frame`` (each frame replaces the last in one update, `show_frame`). Clicking a box
-    selects it (the click's ray against the boxes, `ray_box_hit`): it turns gold, the panel
+    ``/frame`` (each frame replaces the last in one update, `show_frame`); until `set_view` is
+    called the page starts at the first frame's camera (`view_from_camera`). Clicking a box
+    selects it (the click's ray against the boxes, `ray_box_hit`): it turns magenta, the panel
     names it, and a `Selection` goes back to the robot's side over the same connection
     (`stream.link.FrameSender.selections`) and to every `on_select` callback. NBV episode
     snapshots (`add_snapshot`, `stream.viewer.EpisodeSnapshot`) draw under ``/episode`` with
@@ -102,6 +103,7 @@ class OperatorViewer:
         self._lock = threading.RLock()
         self._cloud = None
         self._cloud_mono = False
+        self._view_set = False
         self._lines = None
         self._corners: np.ndarray | None = None
         self._colours: list = []
@@ -145,6 +147,29 @@ class OperatorViewer:
     def stream_port(self) -> int | None:
         """The stream receiver's port (None without a receiver)."""
         return None if self.receiver is None else self.receiver.port
+
+    # ------------------------------------------------------------------ the view
+    def set_view(self, position, look_at, up=None) -> None:
+        """Point every page's camera (and a page that connects later) from `position` at
+        `look_at` (world frame, metres), with `up` the world direction drawn upwards (and
+        orbited about; None: keep the scene's, +z by default)."""
+        position = tuple(float(v) for v in np.asarray(position, np.float64).reshape(3))
+        look_at = tuple(float(v) for v in np.asarray(look_at, np.float64).reshape(3))
+        if up is not None:
+            up = np.asarray(up, np.float64).reshape(3)
+            self.server.scene.set_up_direction(tuple(float(v) for v in up / np.linalg.norm(up)))
+        self.server.initial_camera.position = position
+        self.server.initial_camera.look_at = look_at
+        for client in self.server.get_clients().values():
+            client.camera.position = position
+            client.camera.look_at = look_at
+        self._view_set = True
+
+    def view_from_camera(self, T_world_camera, distance: float = 1.5) -> None:
+        """`set_view` from a camera's pose (OpenCV axes: z forward, y down): the page looks
+        along its optical axis at `distance` m ahead, from 0.3 m behind it, its -y up."""
+        T = np.asarray(T_world_camera, np.float64)
+        self.set_view(T[:3, 3] - 0.3 * T[:3, 2], T[:3, 3] + distance * T[:3, 2], -T[:3, 1])
 
     # ------------------------------------------------------------------ frames
     def show_frame(
@@ -232,7 +257,7 @@ class OperatorViewer:
             self.select(hit)
 
     def select(self, index: int) -> Selection | None:
-        """Select box `index` of the frame shown (what a click on it does): it turns gold, the
+        """Select box `index` of the frame shown (what a click on it does): it turns magenta, the
         panel names it, and the `Selection` goes to the robot's side and the callbacks. None
         if the frame has no such box."""
         with self._lock:
@@ -244,8 +269,9 @@ class OperatorViewer:
             colours = list(self._colours)
             colours[box] = _SELECTED
             self._lines.colors = _edges(self._corners, colours)[1]
-            sel = Selection(seq, box, class_id, score, tuple(float(c) for c in centre),
-                            time.time_ns())
+            # as the link carries it (float32), so both ends hold the same selection
+            sel = Selection(seq, box, class_id, float(np.float32(score)),
+                            tuple(float(c) for c in np.float32(centre)), time.time_ns())
             self.selections.append(sel)
             self._selected_md.content = (
                 f"**Selected:** box {box} of frame {seq} (class {class_id}, score {score:.2f}) "
@@ -388,6 +414,8 @@ class StreamReceiver:
     def _handle(self, message: FrameMessage) -> None:
         decoded = decode_frame(message)
         points, colours = self._cloud(decoded)
+        if not self.viewer._view_set:  # the operator starts at the robot's viewpoint
+            self.viewer.view_from_camera(np.asarray(decoded.camera.T_world_depth))
         self.viewer.show_frame(message.seq, points, colours, decoded.boxes,
                                np.asarray(decoded.camera.T_world_depth))
         self.received += 1

@@ -54,14 +54,17 @@ const m = window.__viserMutable; if (!m || !m.scene) return null;
 const out = {};
 for (const name in m.nodeRefFromName) {
   const o = m.nodeRefFromName[name]; if (!o) continue;
-  let count = 0, points = 0;
+  let count = 0, points = 0, segments = 0;
   o.traverse(x => {
     const pos = x.geometry && x.geometry.attributes && x.geometry.attributes.position;
     if (pos) { count += pos.count; if (x.isPoints) points += pos.count; }
+    const seg = x.geometry && x.geometry.attributes && x.geometry.attributes.instanceStart;
+    if (seg) segments += seg.count;
   });
   let visible = true;
   for (let p = o; p; p = p.parent) if (p.visible === false) visible = false;
-  out[name] = {type: o.type, vertices: count, points: points, visible: visible};
+  out[name] = {type: o.type, vertices: count, points: points, segments: segments,
+               visible: visible};
 }
 return out;
 """
@@ -81,6 +84,19 @@ const p = v.clone().project(m.camera);
 const c = document.querySelector('canvas'); const r = c.getBoundingClientRect();
 return {px: [(p.x + 1) / 2 * r.width + r.left, (1 - p.y) / 2 * r.height + r.top], ndc_z: p.z,
         world: [local.x, local.y, local.z], canvas: [r.left, r.top, r.width, r.height]};
+"""
+
+
+_PROJECT_POINTS = r"""
+const m = window.__viserMutable; if (!m || !m.camera) return null;
+const root = m.nodeRefFromName[""]; if (root) root.updateWorldMatrix(true, false);
+const c = document.querySelector('canvas'); const r = c.getBoundingClientRect();
+const V = m.camera.position.constructor;
+return arguments[0].map(q => {
+  const v = new V(q[0], q[1], q[2]); if (root) v.applyMatrix4(root.matrixWorld);
+  const p = v.project(m.camera);
+  return [(p.x + 1) / 2 * r.width + r.left, (1 - p.y) / 2 * r.height + r.top, p.z];
+});
 """
 
 
@@ -159,13 +175,20 @@ class BrowserPage:
 
     def nodes(self) -> dict[str, dict]:
         """Every scene node by name: three.js `type`, `vertices` (position attribute entries
-        below it), `points` (of those, in point clouds) and `visible`."""
+        below it), `points` (of those, in point clouds), `segments` (line segments below it)
+        and `visible`."""
         return self.driver.execute_script(_NODES) or {}
 
     def project(self, name: str) -> dict | None:
         """Where node `name`'s origin is: `px` (CSS pixels in the window, with the page's
         camera), `world` (the viewer's world frame, metres), `ndc_z`; None if absent."""
         return self.driver.execute_script(_PROJECT, name)
+
+    def project_points(self, points) -> np.ndarray:
+        """Window CSS pixels ``(x, y)`` and NDC depth of world points `(N, 3)` (the viewer's
+        world frame, metres) with the page's camera, `(N, 3)`."""
+        pts = np.asarray(points, np.float64).reshape(-1, 3).tolist()
+        return np.asarray(self.driver.execute_script(_PROJECT_POINTS, pts), np.float64)
 
     def text(self) -> str:
         """The page's visible text."""

@@ -80,6 +80,41 @@ def test_episode_is_deterministic_and_picks_the_flat_pile(case, ours):
     assert sorted(r["brick"][:, 0].tolist()) == [0, 1]
 
 
+def test_on_cycle_sees_every_cycle_and_changes_nothing(case, ours):
+    """`run_episodes(on_cycle=stream.viewer.EpisodeRecorder)`: the records are those without
+    it, and one snapshot a look holds what the robot has (its map, candidates, belief)."""
+    from stream.viewer import EpisodeRecorder
+
+    stages, sims, start = case
+    recorder = EpisodeRecorder(stages, mesh_resolution=0.08)
+    result = run_episodes(stages, jax.tree.map(lambda a: a[:1], sims), start[:1],
+                          method="ours", key=KEYS[:1], on_cycle=recorder)
+    for name, value in records_to_numpy(result.records).items():
+        np.testing.assert_array_equal(value, ours[name][:, :1], err_msg=name)
+    snaps, rec = recorder.snapshots, result.records
+    assert [s.cycle for s in snaps] == [0, 1, 2]
+    assert len(snaps[0].candidates) == 0 and snaps[0].chosen == -1  # the first look
+    valid = np.asarray(result.candidates.valid)[0]
+    assert len(snaps[-1].candidates) == valid.sum()
+    nbv = int(np.asarray(rec.nbv)[-1, 0])
+    assert snaps[-1].chosen == int(valid[:nbv].sum()) and valid[nbv]
+    np.testing.assert_allclose(snaps[-1].utility, np.asarray(result.utility.total)[0][valid])
+    for t, s in enumerate(snaps):
+        assert len(s.path) == t + 1
+        assert len(s.picked) == int(np.asarray(rec.picked)[:t, 0].sum())
+        assert len(s.mesh_faces) > 0 and s.mesh_colours.shape == s.mesh_vertices.shape
+        assert s.mesh_faces.max() < len(s.mesh_vertices)
+        # the GPIS mesh lies on the flat pile and the ground: within the bricks' height
+        assert s.mesh_vertices[:, 2].min() > -0.1 and s.mesh_vertices[:, 2].max() < 0.5
+    np.testing.assert_allclose(snaps[-1].path[-1, :2], np.asarray(result.state.pose)[0, :2])
+    np.testing.assert_allclose(snaps[-1].pose, np.asarray(result.state.pose)[0])
+    # the believed bricks are the belief's (the robot's), not the simulator's
+    assert len(snaps[-1].belief) == int(np.asarray(result.state.belief.valid)[0].sum())
+    assert len(snaps[-1].picked) == 2  # both bricks, drawn where they were when picked
+    with pytest.raises(ValueError, match="on_cycle"):
+        run_episodes(stages, sims, start, scan=True, on_cycle=recorder)
+
+
 def test_the_scanned_episode_is_the_stages_loop(case, ours):
     """`scan=True` (the cycle vmapped and scanned as one program) gives the loop's records."""
     stages, sims, start = case
