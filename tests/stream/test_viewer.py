@@ -101,8 +101,21 @@ def test_a_click_ray_selects_the_nearest_box_it_meets():
 
 
 # ---------------------------------------------------------------- the receiver over TCP
+# the camera's pose in the world: turned about the vertical and raised, so that the camera
+# frame and the world frame differ (boxes are sent in the camera frame, drawn in the world's)
+T_WORLD_CAM = np.eye(4)
+T_WORLD_CAM[:3, :3] = _rotation(0.5, [0.0, 1.0, 0.0])
+T_WORLD_CAM[:3, 3] = [0.4, -0.2, 1.1]
+
+
 def _frame_and_boxes(tum_mm):
-    """The TUM frame (real RGB-D) and two camera-frame boxes in front of it."""
+    """The TUM frame (real RGB-D) posed at `T_WORLD_CAM`, and two camera-frame boxes in front
+    of it."""
+    import equinox as eqx
+
+    camera = eqx.tree_at(lambda c: c.T_world_depth, tum_mm.camera,
+                         jnp.asarray(T_WORLD_CAM, tum_mm.camera.T_world_depth.dtype))
+    tum_mm = tum_mm._replace(camera=camera)
     boxes = BoxAnnotations.create(
         np.stack([_corners([0.0, 0.0, 1.0], [0.08, 0.06, 0.05], _rotation(0.4, [0, 0, 1])),
                   _corners([0.35, 0.15, 1.4], [0.1, 0.1, 0.1], np.eye(3))]).astype(np.float32),
@@ -147,7 +160,8 @@ def test_the_receiver_draws_what_arrives_and_selections_go_back(link, tum_mm):
     (got,) = sender.selections()
     assert (got.seq, got.box, got.class_id) == (5, 1, 1)
     assert got.score == pytest.approx(0.6)
-    np.testing.assert_allclose(got.centre, [0.35, 0.15, 1.4], atol=1e-5)  # T_world_depth = I
+    centre = T_WORLD_CAM[:3, :3] @ [0.35, 0.15, 1.4] + T_WORLD_CAM[:3, 3]  # in the world
+    np.testing.assert_allclose(got.centre, centre, atol=1e-5)
     assert got == sel and viewer.select(7) is None  # no such box: nothing sent
 
 
@@ -256,14 +270,15 @@ def test_the_page_shows_the_points_and_boxes_that_were_sent(page_link, tum_mm, t
     from stream.annotations import BOX_EDGES
 
     near = np.zeros_like(changed)
+    world = boxes.corners @ T_WORLD_CAM[:3, :3].T + T_WORLD_CAM[:3, 3]
     for b in range(boxes.count):
-        px = page.project_points(boxes.corners[b][BOX_EDGES].mean(axis=1))
+        px = page.project_points(world[b][BOX_EDGES].mean(axis=1))
         hits = 0
         for x, y, _ in px:
             x, y = int(round(x)), int(round(y))
             hits += bool(changed[max(y - 2, 0) : y + 3, max(x - 2, 0) : x + 3].any())
         assert hits >= 9, (b, hits)
-        corners = page.project_points(boxes.corners[b])
+        corners = page.project_points(world[b])
         lo, hi = np.floor(corners[:, :2].min(0)).astype(int), np.ceil(corners[:, :2].max(0))
         near[max(lo[1] - 4, 0) : int(hi[1]) + 5, max(lo[0] - 4, 0) : int(hi[0]) + 5] = True
     assert changed[~near].mean() < 0.002  # the rest of the page is the same
@@ -275,7 +290,7 @@ def test_a_click_on_a_box_reaches_the_robot_side(page_link, tum_mm, tmp_path):
     sender.send(_message(frame, boxes, 1))
     page.wait(_status_shows(page, 1), 60, "frame 1")
     sender.selections()
-    centre = box_pose(boxes.corners[0])[0]
+    centre = T_WORLD_CAM[:3, :3] @ box_pose(boxes.corners[0])[0] + T_WORLD_CAM[:3, 3]
     (x, y, _), = page.project_points(centre[None])
     page.click(x, y)
     _wait(lambda: bool(sender._selections), 30, "the selection at the robot's side")
