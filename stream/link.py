@@ -2,7 +2,8 @@
 
 Both directions share one TCP connection and one framing: each packet is a 4-byte little-endian
 length followed by that many bytes; a zero length ends the stream. The robot's side
-(`FrameSender`) writes packed frame messages (`stream.message.pack_message`); the operator's
+(`FrameSender`) writes packed frame messages (`stream.message.pack_message`) and NBV episode
+snapshots (`stream.viewer.pack_snapshot`, told apart by their magic); the operator's
 side (`stream.viewer`) writes back packed `Selection` messages, which a background thread of the
 sender collects (`FrameSender.selections`).
 
@@ -179,6 +180,15 @@ class FrameSender:
         length prefix). `raw` sends those bytes as the packet instead (a test's corrupt or
         truncated message)."""
         data = pack_message(message.with_send_time(time.time_ns())) if raw is None else raw
+        send_packet(self._sock, data)
+        return len(data) + _LENGTH.size
+
+    def send_snapshot(self, snapshot) -> int:
+        """Send an NBV episode snapshot (`stream.viewer.EpisodeSnapshot`, packed by
+        `stream.viewer.pack_snapshot`); returns the bytes written."""
+        from stream.viewer._episode import pack_snapshot
+
+        data = pack_snapshot(snapshot)
         send_packet(self._sock, data)
         return len(data) + _LENGTH.size
 

@@ -1,13 +1,14 @@
 """The remote operator's view (thesis Chapter 6): a live 3D viewer in the browser, on viser.
 
-`OperatorViewer` serves a page (viser: three.js in the browser, a websocket from Python) and,
-with its `StreamReceiver`, listens for the robot's frame messages on a TCP port: what it draws
-is what arrives (the reconstructed coloured cloud of each frame, System 2's boxes from the
-frame's annotations), not what the sender holds. Clicking a box sends a `stream.link.Selection`
-back to the robot's side (`stream.link.FrameSender.selections`). An NBV episode's snapshots
-(`EpisodeRecorder`, `nbv.run_episodes`' ``on_cycle``) draw the GPIS mesh coloured by variance,
-frontier cells, candidate views coloured by utility with the chosen NBV, the base's pose and
-path, believed and picked bricks, with a cycle slider for the replay.
+`OperatorViewer` serves a page (viser: three.js in the browser, a websocket from Python) and, with
+its `StreamReceiver`, listens for the robot's frame messages on a TCP port: what it draws is what
+arrives (the reconstructed coloured cloud of each frame, System 2's boxes from the frame's
+annotations), not what the sender holds. Clicking a box sends a `stream.link.Selection` back to the
+robot's side (`stream.link.FrameSender.selections`). An NBV episode's snapshots (`EpisodeRecorder`,
+`nbv.run_episodes`' ``on_cycle``), sent over the same link, draw the GPIS mesh coloured by variance,
+frontier cells, candidate views coloured by utility with the chosen NBV, the base's pose and path,
+believed and picked bricks, with a cycle slider for the replay.
+
 
     python -m stream.viewer                 # the shared mOSD scans, System 2 boxes, 15 fps
     python -m stream.viewer --demo episode  # a small NBV episode, drawn live
@@ -17,7 +18,14 @@ Needs the ``viewer`` extra (viser; selenium for the browser).
 """
 
 from stream.link import FrameSender, Selection
-from stream.viewer._episode import EpisodeRecorder, EpisodeSnapshot, draw_snapshot, snapshot
+from stream.viewer._episode import (
+    EpisodeRecorder,
+    EpisodeSnapshot,
+    draw_snapshot,
+    pack_snapshot,
+    snapshot,
+    unpack_snapshot,
+)
 from stream.viewer._scene import box_pose
 from stream.viewer._viewer import OperatorViewer, StreamReceiver
 
@@ -30,5 +38,7 @@ __all__ = [
     "StreamReceiver",
     "box_pose",
     "draw_snapshot",
+    "pack_snapshot",
     "snapshot",
+    "unpack_snapshot",
 ]

@@ -85,7 +85,8 @@ def send_frames(
 
 
 def episode_demo(viewer, *, cycles: int = 4, scenes: int = 1):
-    """A small NBV episode (two green bricks, ours), drawn live in `viewer`; its result."""
+    """A small NBV episode (two green bricks, ours), its snapshots sent over the operator
+    link to `viewer`, which draws them as they arrive; the episode's result."""
     import jax
     import jax.numpy as jnp
 
@@ -98,7 +99,7 @@ def episode_demo(viewer, *, cycles: int = 4, scenes: int = 1):
     from scenes.piles import build_piles
     from stream.viewer._episode import EpisodeRecorder
 
-    model, _ = build_piles([([GREEN, GREEN, GREEN], (0.0, 0.0))])
+    model, _ = build_piles([([GREEN, GREEN], (0.0, 0.0))])  # side by side, at rest
     spec = EpisodeSpec(
         grid=GroundGrid.around([0.0, 0.0], 1.6, 0.1),
         candidates=CandidateSpec(num_segments=12, ray_samples=32, max_radius=1.2),
@@ -110,8 +111,9 @@ def episode_demo(viewer, *, cycles: int = 4, scenes: int = 1):
     sims = jax.vmap(lambda qpos: init_state(model, qpos))(jnp.broadcast_to(q, (scenes, *q.shape)))
     start = jnp.asarray([[-1.3, -0.4, 0.3]] * scenes)
     stages = Stages(model, spec)
-    recorder = EpisodeRecorder(stages, viewer)
-    return run_episodes(stages, sims, start, method="ours", on_cycle=recorder)
+    with FrameSender("127.0.0.1", viewer.stream_port) as sender:
+        recorder = EpisodeRecorder(stages, sender=sender)
+        return run_episodes(stages, sims, start, method="ours", on_cycle=recorder)
 
 
 def main(argv=None) -> int:

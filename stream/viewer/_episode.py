@@ -1,24 +1,41 @@
 """NBV episodes in the viewer: what one cycle of one scene shows (the thesis' Fig. 4.3 in 3D).
 
-`EpisodeRecorder` is `nbv.run_episodes`' ``on_cycle`` callback: after the first look and after
-every cycle it takes a snapshot of one scene of the batch (`snapshot`) and hands it to an
-`OperatorViewer` (live) or keeps it (replay). A snapshot holds only what the robot has: its
-map (the GPIS zero level set, meshed, coloured by the map's variance; the OctoMap methods,
-which have no GPIS, show their top surface), the map's frontier cells, the candidate views
-coloured by utility with the chosen NBV, the base's pose and path, and the bricks it believes
-in; the bricks it picked are drawn at their simulator pose when picked (a display of what
+`EpisodeRecorder` is `nbv.run_episodes`' ``on_cycle`` callback: after the first look and after every
+cycle it takes a snapshot of one scene of the batch (`snapshot`) and sends it over the operator link
+(`pack_snapshot`, `stream.link.FrameSender.send_snapshot`) to the viewer, which draws what arrives
+(live, and a slider to replay), or hands it to a viewer in the same process. A snapshot holds only
+what the robot has: its map (the GPIS zero level set, meshed, coloured by the map's variance; the
+OctoMap methods, which have no GPIS, show their top surface), the map's frontier cells, the
+candidate views coloured by utility with the chosen NBV, the base's pose and path, and the bricks it
+believes in; the bricks it picked are drawn at their simulator pose when picked (a display of what
 left the pile, labelled so in the panel).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import io
+import json
+import struct
+import zlib
 
 import numpy as np
 
 from stream.viewer._scene import box_pose, quat_from_matrix, ramp
 
-__all__ = ["EpisodeRecorder", "EpisodeSnapshot", "draw_snapshot", "snapshot"]
+__all__ = [
+    "EpisodeRecorder",
+    "EpisodeSnapshot",
+    "draw_snapshot",
+    "pack_snapshot",
+    "snapshot",
+    "unpack_snapshot",
+]
+
+_MAGIC = b"APJE"
+_VERSION = 1
+_ARRAYS = ("pose", "camera", "path", "mesh_vertices", "mesh_faces", "mesh_colours", "frontier",
+           "candidates", "utility", "belief", "picked")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +80,58 @@ class EpisodeSnapshot:
             f" bricks, {len(self.picked)} picked (drawn at their simulator pose), bricks "
             f"{self.bricks_percent:.0f} %, map {self.coverage_percent:.0f} %"
         )
+
+
+def pack_snapshot(snap: EpisodeSnapshot) -> bytes:
+    """The bytes of `snap` for the operator link: magic ``b"APJE"``, version (u8), the length
+    of a JSON header (u32: cycle, chosen, fov, the percentages, method), the header, an
+    uncompressed ``.npz`` of the arrays (no pickles), and a CRC-32 (zlib) of everything
+    before it."""
+    header = json.dumps({"cycle": int(snap.cycle), "chosen": int(snap.chosen),
+                         "fov": [float(v) for v in snap.fov],
+                         "bricks_percent": float(snap.bricks_percent),
+                         "coverage_percent": float(snap.coverage_percent),
+                         "method": str(snap.method)}).encode()
+    arrays = io.BytesIO()
+    np.savez(arrays, **{name: np.asarray(getattr(snap, name)) for name in _ARRAYS})
+    body = _MAGIC + struct.pack("<BI", _VERSION, len(header)) + header + arrays.getvalue()
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def unpack_snapshot(data: bytes) -> EpisodeSnapshot:
+    """Parse `pack_snapshot` bytes. **Raises:** `ValueError` for a wrong magic, version,
+    length or CRC, a missing array or one of the wrong shape."""
+    data = bytes(data)
+    if len(data) < 13 or data[:4] != _MAGIC:
+        raise ValueError("not an episode snapshot message")
+    if zlib.crc32(data[:-4]) != struct.unpack_from("<I", data, len(data) - 4)[0]:
+        raise ValueError("episode snapshot corrupt: CRC-32 mismatch")
+    version, size = struct.unpack_from("<BI", data, 4)
+    if version != _VERSION or 9 + size > len(data) - 4:
+        raise ValueError(f"episode snapshot of version {version}, header {size} bytes: unreadable")
+    try:
+        header = json.loads(data[9 : 9 + size])
+        with np.load(io.BytesIO(data[9 + size : -4]), allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in _ARRAYS}
+        snap = EpisodeSnapshot(**arrays, cycle=int(header["cycle"]),
+                               chosen=int(header["chosen"]),
+                               fov=tuple(float(v) for v in header["fov"]),
+                               bricks_percent=float(header["bricks_percent"]),
+                               coverage_percent=float(header["coverage_percent"]),
+                               method=str(header["method"]))
+    except (KeyError, TypeError, ValueError, OSError) as err:
+        raise ValueError(f"episode snapshot unreadable: {err}") from err
+    n = len(snap.candidates)
+    ok = snap.pose.shape == (3,) and snap.camera.shape == (4, 4)
+    ok &= snap.candidates.shape[1:] == (4, 4) and snap.utility.shape == (n,)
+    ok &= -1 <= snap.chosen < max(n, 1)
+    ok &= snap.mesh_vertices.shape[1:] == (3,) and snap.mesh_faces.shape[1:] == (3,)
+    ok &= snap.mesh_colours.shape == snap.mesh_vertices.shape
+    ok &= snap.belief.shape[1:] == (8, 3) and snap.picked.shape[1:] == (8, 3)
+    ok &= not len(snap.mesh_faces) or int(snap.mesh_faces.max()) < len(snap.mesh_vertices)
+    if not ok:
+        raise ValueError("episode snapshot arrays of inconsistent shapes")
+    return snap
 
 
 def _take(tree, scene: int):
@@ -235,15 +304,18 @@ def snapshot(
 
 class EpisodeRecorder:
     """`nbv.run_episodes`' ``on_cycle`` callback: a snapshot of `scene` after the first look
-    and after every cycle, kept in `snapshots` and, with a `viewer`, drawn as it arrives.
+    and after every cycle, kept in `snapshots` and, as it is taken, sent over the operator
+    link (`sender`, a `stream.link.FrameSender`: the viewer draws what arrives) or handed to
+    a `viewer` in the same process.
 
     **Arguments:** `stages` (the episode's `nbv.Stages`); `viewer` (an `OperatorViewer` or
-    None); `scene`; `method`; `mesh_resolution`."""
+    None); `sender` (a `FrameSender` or None); `scene`; `method`; `mesh_resolution`."""
 
-    def __init__(self, stages, viewer=None, *, scene: int = 0, method: str = "ours",
-                 mesh_resolution: float = 0.05):
+    def __init__(self, stages, viewer=None, *, sender=None, scene: int = 0,
+                 method: str = "ours", mesh_resolution: float = 0.05):
         self.stages = stages
         self.viewer = viewer
+        self.sender = sender
         self.scene = int(scene)
         self.method = method
         self.mesh_resolution = float(mesh_resolution)
@@ -274,6 +346,8 @@ class EpisodeRecorder:
         self.snapshots.append(snap)
         if self.viewer is not None:
             self.viewer.add_snapshot(snap)
+        if self.sender is not None:
+            self.sender.send_snapshot(snap)
 
 
 def draw_snapshot(scene, snap: EpisodeSnapshot) -> None:

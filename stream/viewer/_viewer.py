@@ -16,6 +16,8 @@ from stream.annotations import BOX_EDGES, BoxAnnotations
 from stream.codecs import CodecError
 from stream.link import Selection, pack_selection, recv_packet, send_packet
 from stream.message import FrameMessage, MessageError, decode_frame, unpack_message
+from stream.viewer._episode import _MAGIC as SNAPSHOT_MAGIC
+from stream.viewer._episode import unpack_snapshot
 from stream.viewer._scene import box_pose, class_colour, to_world_corners
 
 __all__ = ["OperatorViewer", "StreamReceiver"]
@@ -61,24 +63,25 @@ def ray_box_hit(origin: np.ndarray, direction: np.ndarray, corners: np.ndarray) 
 class OperatorViewer:
     """The remote operator's view (thesis Chapter 6) in a browser, on viser.
 
-    What it draws arrives on the stream (`StreamReceiver`, started with `stream_port`): each
-    frame's reconstructed cloud and System 2's boxes from the frame's annotations, under
-    ``/frame`` (each frame replaces the last in one update, `show_frame`); until `set_view` is
-    called the page starts at the first frame's camera (`view_from_camera`). Clicking a box
-    selects it (the click's ray against the boxes, `ray_box_hit`): it turns magenta, the panel
-    names it, and a `Selection` goes back to the robot's side over the same connection
-    (`stream.link.FrameSender.selections`) and to every `on_select` callback. NBV episode
-    snapshots (`add_snapshot`, `stream.viewer.EpisodeSnapshot`) draw under ``/episode`` with
-    a cycle slider; with "follow live" on, each new snapshot is shown as it arrives. A client
-    that connects later, or reconnects, gets the current scene (viser keeps it). Bad messages
-    are reported in the page's panel, as a notification and in the log (`report_error`); the
-    viewer keeps running.
+    What it draws arrives on the stream (frames, and NBV episode snapshots) (`StreamReceiver`,
+    started with `stream_port`): each frame's reconstructed cloud and System 2's boxes from the
+    frame's annotations, under ``/frame`` (each frame replaces the last in one update,
+    `show_frame`); until `set_view` is called the page starts at the first frame's camera
+    (`view_from_camera`). Clicking a box selects it (the click's ray against the boxes,
+    `ray_box_hit`): it turns magenta, the panel names it, and a `Selection` goes back to the robot's
+    side over the same connection (`stream.link.FrameSender.selections`) and to every `on_select`
+    callback. NBV episode snapshots (`add_snapshot`, `stream.viewer.EpisodeSnapshot`) draw under
+    ``/episode`` with a cycle slider; with "follow live" on, each new snapshot is shown as it
+    arrives. A client that connects later, or reconnects, gets the current scene (viser keeps it).
+    Bad messages are reported in the page's panel, as a notification and in the log
+    (`report_error`); the viewer keeps running.
 
     **Arguments:** `host`, `port` (the page; 0: a free port); `stream_port` (the stream
     receiver's port on `host`; 0: a free one; None: no receiver, draw with `show_frame`);
     `every` (the receiver's subsampling step, `stream.subsample`: 2 is 50 % of the points);
-    `point_size` (m); `precision` (``"float16"`` or ``"float32"``: the positions sent to the
-    page).
+    `point_size` (m); `precision` (``"float32"`` or ``"float16"``: the positions sent to the
+    page; float16 halves the bytes, but the page (software WebGL, `benchmarks/viewer.py`'s
+    machine) applied a 96k-point update in 350 ms median against 270 ms for float32).
     """
 
     def __init__(
@@ -89,7 +92,7 @@ class OperatorViewer:
         stream_port: int | None = 0,
         every: int = 1,
         point_size: float = 0.006,
-        precision: str = "float16",
+        precision: str = "float32",
     ):
         viser = require("viser")
         if every < 1:
@@ -367,8 +370,10 @@ class StreamReceiver:
     (`stream.reconstruct_world`, then `stream.subsample` with `every`) and draws it with the
     boxes of the frame's annotations (`OperatorViewer.show_frame`). A message that does not
     parse or decode is reported (`OperatorViewer.report_error`) and skipped; a sender that
-    drops mid-message is reported and the next one is accepted. Selections go back on the
-    current connection (`send_selection`). `received` counts frames drawn; `send_ns` maps
+    drops mid-message is reported and the next one is accepted. NBV episode snapshots
+    (`stream.viewer.pack_snapshot`) join the viewer's replay (`OperatorViewer.add_snapshot`).
+    Selections go back on the current connection (`send_selection`). `received` counts frames
+    drawn, `snapshots` the snapshots; `send_ns` maps
     each drawn frame's sequence number to its send time (ns)."""
 
     def __init__(self, viewer: OperatorViewer, host: str, port: int, every: int):
@@ -384,6 +389,7 @@ class StreamReceiver:
         self._stop = threading.Event()
         self._rebuild: dict[tuple, Callable] = {}
         self.received = 0
+        self.snapshots = 0
         self.packets = 0
         self.send_ns: dict[int, int] = {}
         self.drawn_ns: dict[int, int] = {}
@@ -436,7 +442,11 @@ class StreamReceiver:
                 return
             self.packets += 1
             try:
-                self._handle(unpack_message(data))
+                if data[:4] == SNAPSHOT_MAGIC:
+                    self.viewer.add_snapshot(unpack_snapshot(data))
+                    self.snapshots += 1
+                else:
+                    self._handle(unpack_message(data))
             except (MessageError, CodecError, ValueError) as err:
                 self.viewer.report_error(f"message {self.packets} skipped: {err}")
 

@@ -194,10 +194,25 @@ class BrowserPage:
         """The page's visible text."""
         return self.driver.execute_script("return document.body.innerText;")
 
-    def screenshot(self, path=None) -> np.ndarray:
-        """The window as `uint8[H, W, 3]` RGB (also written to `path` as PNG)."""
+    def dismiss_notifications(self) -> int:
+        """Close the page's notifications (viser's "software WebGL" warning, stream errors);
+        returns how many were open."""
+        closed = self.driver.execute_script(
+            "const b = document.querySelectorAll('.mantine-Notification-closeButton');"
+            "b.forEach(x => x.click()); return b.length;")
+        if closed:
+            self.wait(lambda: not self.driver.execute_script(
+                "return document.querySelectorAll('.mantine-Notification-root').length;"),
+                5.0, "the notifications closing")
+        return int(closed)
+
+    def screenshot(self, path=None, *, notifications: bool = False) -> np.ndarray:
+        """The window as `uint8[H, W, 3]` RGB (also written to `path` as PNG), the page's
+        notifications closed first unless `notifications`."""
         from PIL import Image
 
+        if not notifications:
+            self.dismiss_notifications()
         png = self.driver.get_screenshot_as_png()
         if path is not None:
             with open(path, "wb") as f:

@@ -18,7 +18,13 @@ pytest.importorskip("viser", reason="the viewer needs the 'viewer' extra (viser)
 from stream import BoxAnnotations, Png16, RawColour, box_corners, encode_frame, pack_message  # noqa: E402
 from stream.link import FrameSender, Selection, pack_selection, unpack_selection  # noqa: E402
 from stream.reconstruction import reconstruct_world, subsample  # noqa: E402
-from stream.viewer import EpisodeSnapshot, OperatorViewer, box_pose  # noqa: E402
+from stream.viewer import (  # noqa: E402
+    EpisodeSnapshot,
+    OperatorViewer,
+    box_pose,
+    pack_snapshot,
+    unpack_snapshot,
+)
 from stream.viewer._viewer import ray_box_hit  # noqa: E402
 from stream.viewer.testing import BrowserPage, browser_available  # noqa: E402
 
@@ -100,6 +106,23 @@ def test_a_click_ray_selects_the_nearest_box_it_meets():
     assert ray_box_hit(np.array([5.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), boxes) == -1
 
 
+def _snapshot(cycle, k):
+    """A hand-made snapshot with `k` candidates (a tetrahedron for a map)."""
+    cams = np.tile(np.eye(4), (k, 1, 1))
+    cams[:, 0, 3] = np.linspace(-1, 1, k)
+    verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    return EpisodeSnapshot(
+        cycle=cycle, pose=np.array([0.5 * cycle, -1.0, 0.3]), camera=np.eye(4),
+        path=np.array([[0.5 * t, -1.0, 0.0] for t in range(cycle + 1)]),
+        mesh_vertices=verts, mesh_faces=np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
+        mesh_colours=np.full((4, 3), 120, np.uint8), frontier=np.zeros((2, 3), np.float32),
+        candidates=cams, utility=np.arange(k, dtype=float), chosen=k - 1,
+        belief=np.zeros((1, 8, 3)) + _corners([0, 0, 0.1], [0.3, 0.1, 0.1], np.eye(3)),
+        picked=np.zeros((cycle, 8, 3)) + _corners([1, 1, 0.1], [0.3, 0.1, 0.1], np.eye(3)),
+        fov=(1.0, 4 / 3),
+    )  # fmt: skip
+
+
 # ---------------------------------------------------------------- the receiver over TCP
 # the camera's pose in the world: turned about the vertical and raised, so that the camera
 # frame and the world frame differ (boxes are sent in the camera frame, drawn in the world's)
@@ -153,8 +176,7 @@ def test_the_receiver_draws_what_arrives_and_selections_go_back(link, tum_mm):
     sender.send(_message(frame, boxes, 5))
     _wait(lambda: viewer.receiver.received > before, what="the frame's drawing")
     assert viewer.shown_seqs[-1] == 5
-    # sent to the page as float16: 11 significant bits
-    np.testing.assert_allclose(viewer._cloud.points, _expected_points(frame), rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(viewer._cloud.points, _expected_points(frame), atol=1e-6)
     sel = viewer.select(1)
     _wait(lambda: bool(sender._selections), what="the selection's arrival")
     (got,) = sender.selections()
@@ -199,6 +221,48 @@ def test_a_sender_that_drops_mid_message_is_reported_and_the_next_is_accepted(li
         again.send(_message(frame, boxes, 9))
         _wait(lambda: viewer.receiver.received > received, what="a reconnected sender's frame")
     assert viewer.shown_seqs[-1] == 9
+
+
+def _assert_same_snapshot(a, b):
+    for field in a.__dataclass_fields__:
+        x, y = getattr(a, field), getattr(b, field)
+        if isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y, err_msg=field)
+        else:
+            assert x == y, field
+
+
+def test_episode_snapshots_round_trip_and_corruption_is_refused():
+    snap = _snapshot(2, 5)
+    data = pack_snapshot(snap)
+    _assert_same_snapshot(unpack_snapshot(data), snap)
+    rng = np.random.default_rng(0)
+    for i in rng.choice(len(data), 40, replace=False):
+        bad = bytearray(data)
+        bad[i] ^= 0x01
+        with pytest.raises(ValueError):
+            unpack_snapshot(bytes(bad))
+    with pytest.raises(ValueError):
+        unpack_snapshot(data[:-7])
+    import dataclasses
+
+    wrong = dataclasses.replace(snap, utility=np.zeros(4))  # 5 candidates, 4 utilities
+    with pytest.raises(ValueError, match="inconsistent"):
+        unpack_snapshot(pack_snapshot(wrong))
+
+
+def test_snapshots_sent_on_the_link_join_the_replay(link):
+    viewer, _ = link
+    viewer.clear_snapshots()
+    link[1].close()  # the receiver serves one sender at a time
+    got = viewer.receiver.snapshots
+    with FrameSender("127.0.0.1", viewer.stream_port) as sender:
+        for t in range(3):
+            sender.send_snapshot(_snapshot(t, 3 + t))
+        _wait(lambda: viewer.receiver.snapshots == got + 3, what="three snapshots")
+    assert [s.cycle for s in viewer.snapshots] == [0, 1, 2]
+    _assert_same_snapshot(viewer.snapshots[1], _snapshot(1, 4))
+    assert viewer._shown_snapshot == 2  # follow live
 
 
 def test_show_frame_refuses_what_it_cannot_draw():
@@ -326,32 +390,15 @@ def test_a_page_that_reconnects_gets_the_current_scene(page_link, tum_mm):
     assert page.nodes()["/frame/boxes"]["segments"] == 12 * boxes.count
 
 
-def _snapshot(cycle, k):
-    """A hand-made snapshot with `k` candidates (a tetrahedron for a map)."""
-    cams = np.tile(np.eye(4), (k, 1, 1))
-    cams[:, 0, 3] = np.linspace(-1, 1, k)
-    verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
-    return EpisodeSnapshot(
-        cycle=cycle, pose=np.array([0.5 * cycle, -1.0, 0.3]), camera=np.eye(4),
-        path=np.array([[0.5 * t, -1.0, 0.0] for t in range(cycle + 1)]),
-        mesh_vertices=verts, mesh_faces=np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
-        mesh_colours=np.full((4, 3), 120, np.uint8), frontier=np.zeros((2, 3), np.float32),
-        candidates=cams, utility=np.arange(k, dtype=float), chosen=k - 1,
-        belief=np.zeros((1, 8, 3)) + _corners([0, 0, 0.1], [0.3, 0.1, 0.1], np.eye(3)),
-        picked=np.zeros((cycle, 8, 3)) + _corners([1, 1, 0.1], [0.3, 0.1, 0.1], np.eye(3)),
-        fov=(1.0, 4 / 3),
-    )  # fmt: skip
-
-
 def _candidates_in_page(page):
     return sum(1 for n in page.nodes() if n.startswith("/episode/candidates/c"))
 
 
 def test_an_episode_replays_with_the_cycle_slider(page_link, tmp_path):
-    viewer, _, page = page_link
+    viewer, sender, page = page_link
     viewer.clear_snapshots()
-    for t, k in enumerate((3, 5, 8)):
-        viewer.add_snapshot(_snapshot(t, k))
+    for t, k in enumerate((3, 5, 8)):  # over the link, as `EpisodeRecorder(sender=...)` sends
+        sender.send_snapshot(_snapshot(t, k))
     page.wait(lambda: _candidates_in_page(page) == 8, 30, "the live snapshot's 8 candidates")
     nodes = page.nodes()
     assert nodes["/episode/map"]["vertices"] >= 4 and len(
