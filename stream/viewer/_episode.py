@@ -219,7 +219,7 @@ def snapshot(
     picked: np.ndarray | None = None,
     method: str = "ours",
     mesh_resolution: float = 0.05,
-    frontier_share: float = 0.25,
+    frontier_share: float = 0.5,
 ) -> EpisodeSnapshot:
     """A snapshot of `scene` of a batched episode (`nbv.run_episodes`' carry after a cycle).
 
@@ -362,13 +362,13 @@ def draw_snapshot(scene, snap: EpisodeSnapshot) -> None:
         scene.add_mesh_trimesh("/episode/map", mesh)
     if len(snap.frontier):
         scene.add_point_cloud("/episode/frontier", snap.frontier, (255, 60, 200),
-                              point_size=0.04, point_shape="circle")
+                              point_size=0.025, point_shape="circle")
     colours = ramp(snap.utility, cmap="plasma")
     fov, aspect = snap.fov
     for k, T in enumerate(snap.candidates):
         chosen = k == snap.chosen
         scene.add_camera_frustum(
-            f"/episode/candidates/c{k}", fov=fov, aspect=aspect, scale=0.25 if chosen else 0.12,
+            f"/episode/candidates/c{k}", fov=fov, aspect=aspect, scale=0.2 if chosen else 0.08,
             color=(255, 0, 0) if chosen else tuple(int(v) for v in colours[k]),
             wxyz=quat_from_matrix(T[:3, :3]), position=T[:3, 3],
             thickness=0.012 if chosen else 0.005,
