@@ -141,12 +141,15 @@ def _take(tree, scene: int):
 
 
 def _corners(position, rotation, extents) -> np.ndarray:
-    bits = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
-    signs = 2.0 * bits - 1.0
-    half = np.asarray(extents, np.float64)[:, None, :] / 2
-    local = signs[None] * half
-    return (np.einsum("bij,bkj->bki", np.asarray(rotation, np.float64), local)
-            + np.asarray(position, np.float64)[:, None, :])
+    """`stream.box_corners` of boxes `(B, 3)`, `(B, 3, 3)`, full extents `(B, 3)`: `(B, 8, 3)`."""
+    import jax
+    import jax.numpy as jnp
+
+    from stream.annotations import box_corners
+
+    half = jnp.asarray(extents, jnp.float32) / 2
+    return np.asarray(jax.vmap(box_corners)(jnp.asarray(position, jnp.float32), half,
+                                            jnp.asarray(rotation, jnp.float32)), np.float64)
 
 
 def _gpis_mesh(m, lower, upper, resolution: float, chunk: int = 8192):

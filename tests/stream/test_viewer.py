@@ -414,3 +414,15 @@ def test_an_episode_replays_with_the_cycle_slider(page_link, tmp_path):
     thumb.send_keys(Keys.ARROW_RIGHT)
     page.wait(lambda: _candidates_in_page(page) == 5, 30, "cycle 1's 5 candidates")
     _shot(page, tmp_path, "viewer_episode")
+
+
+def test_the_command_line_serves_and_refuses_bad_options(capsys):
+    from stream.viewer._demo import main
+
+    assert main(["--demo", "none", "--duration", "0.2", "--port", "0", "--stream-port", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "viewer: http://127.0.0.1:" in out and "frame messages on 127.0.0.1:" in out
+    for bad in (["--fps", "0"], ["--every", "0"], ["--demo", "nope"]):
+        with pytest.raises(SystemExit) as err:
+            main(bad)
+        assert err.value.code == 2
