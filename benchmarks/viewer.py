@@ -13,8 +13,8 @@ WebGL: SwiftShader, no GPU), and the page's own probe records when each frame wa
   beforehand, handed to `show_frame` at the same rate (time stamped at the call).
 
 Reported per arm: latency from the stamp to the first animation frame after the page applied
-the frame (median, 95th percentile), the page's frame rate (frames drawn over the span from the
-first to the last drawn), and the share of sent frames the page drew (it skips frames when it
+the frame (median, 95th percentile), the page's frame rate (frames drawn over the time from the
+first send to the last draw), and the share of sent frames the page drew (it skips frames when it
 falls behind). Everything (sender, receiver, viser server, Chromium and its software
 rasteriser) shares this machine's cores.
 
@@ -57,14 +57,14 @@ def codecs(description, quality):
 def stats(viewer_drawn: dict[int, float], stamps: dict[int, float]) -> dict:
     seqs = sorted(s for s in viewer_drawn if s in stamps)
     lat = np.array([viewer_drawn[s] - stamps[s] for s in seqs])
-    times = np.sort(np.array([viewer_drawn[s] for s in seqs]))
-    span = (times[-1] - times[0]) / 1e3 if len(times) > 1 else 0.0
+    # the page's rate: frames drawn over the time from the first send to the last draw
+    span = (max(viewer_drawn[s] for s in seqs) - min(stamps.values())) / 1e3 if seqs else 0.0
     return {
         "sent": len(stamps),
         "drawn": len(seqs),
         "latency_ms_median": float(np.median(lat)) if len(lat) else float("nan"),
         "latency_ms_p95": float(np.percentile(lat, 95)) if len(lat) else float("nan"),
-        "page_fps": (len(times) - 1) / span if span > 0 else 0.0,
+        "page_fps": len(seqs) / span if span > 0 else 0.0,
     }
 
 
