@@ -15,6 +15,13 @@ believed and picked bricks, with a cycle slider for the replay.
 
 `stream.viewer.testing.BrowserPage` drives the page in headless Chromium (tests, benchmarks).
 Needs the ``viewer`` extra (viser; selenium for the browser).
+
+Why viser rather than rerun: the viewer is a Python object in the robot's or the operator's
+process (a scene graph set from numpy, updated in place), clicks arrive in Python as rays or
+node events (the selection that goes back), a page that reconnects gets the current scene,
+and viser exposes its three.js scene to end-to-end tests (what the browser tests read); rerun
+logs into its own viewer application (native or wasm), made for recordings more than for a
+two-way link.
 """
 
 from stream.link import FrameSender, Selection

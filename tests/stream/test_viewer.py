@@ -187,7 +187,10 @@ def test_the_receiver_draws_what_arrives_and_selections_go_back(link, tum_mm):
     assert got == sel and viewer.select(7) is None  # no such box: nothing sent
 
 
-def test_bad_messages_are_reported_and_the_receiver_goes_on(link, tum_mm):
+def test_bad_messages_are_reported_and_the_receiver_goes_on(link, tum_mm, caplog):
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="stream.viewer")
     viewer, sender = link
     frame, boxes = _frame_and_boxes(tum_mm)
     data = bytearray(pack_message(_message(frame, boxes, 6)))
@@ -200,6 +203,9 @@ def test_bad_messages_are_reported_and_the_receiver_goes_on(link, tum_mm):
     assert viewer.shown_seqs[-1] == 7
     new = viewer.errors[errors:]
     assert len(new) == 2 and "CRC" in new[0] and "truncated" in new[1], new
+    logged = [r.getMessage() for r in caplog.records if r.name == "stream.viewer"]
+    wanted = [f"stream error: {e}" for e in new]
+    assert [m for m in logged if "CRC" in m or "truncated" in m] == wanted
 
 
 def test_a_sender_that_drops_mid_message_is_reported_and_the_next_is_accepted(link, tum_mm):
