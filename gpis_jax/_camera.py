@@ -8,76 +8,12 @@ camera-to-world transform.
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def check_intrinsics(K: ArrayLike, dtype) -> Float[Array, "3 3"]:
-    """`K` as a `(3, 3)` array of `dtype`; a clear error for a wrong shape or bad focal lengths
-    (eagerly for a concrete `K`; at run time through `equinox.error_if` for a traced one, so
-    that `fx <= 0` does not mirror or empty a frame under `jit`)."""
-    if np.shape(K) != (3, 3):
-        raise ValueError(f"intrinsics K must have shape (3, 3), got {np.shape(K)}")
-    if _is_concrete(K):
-        k = np.asarray(K, np.float64)
-        if not (np.all(np.isfinite(k)) and k[0, 0] > 0 and k[1, 1] > 0):
-            raise ValueError(f"intrinsics K must be finite with fx, fy > 0, got\n{k}")
-        return jnp.asarray(K, dtype)
-    K = jnp.asarray(K, dtype)
-    bad = ~jnp.all(jnp.isfinite(K)) | (K[0, 0] <= 0) | (K[1, 1] <= 0)
-    return eqx.error_if(K, bad, "intrinsics K must be finite with fx, fy > 0")
-
-
-def _rigid_error(T):
-    """How far `T` is from a rigid transform: the largest entry of ``|RᵀR - I|`` and of the
-    bottom row's distance from ``(0, 0, 0, 1)``, and ``det R``."""
-    xp = np if isinstance(T, np.ndarray) else jnp
-    R = T[:3, :3]
-    ortho = xp.max(xp.abs(R.T @ R - xp.eye(3, dtype=R.dtype)))
-    row = xp.max(xp.abs(T[3] - xp.asarray([0, 0, 0, 1], dtype=T.dtype)))
-    return xp.maximum(ortho, row), xp.linalg.det(R)
-
-
-def _rigid_tolerance(dtype) -> float:
-    # a float32 pose composed of a few products is rigid to ~1e-6; 1e-3 allows rounding and
-    # refuses a scaled or sheared matrix
-    return 1e-3 if np.dtype(dtype) == np.float32 else 1e-6
-
-
-def check_pose(T_world_cam: ArrayLike, dtype, *, what: str = "T_world_cam") -> Float[Array, "4 4"]:
-    """The pose as a `(4, 4)` array; a clear error when it is not finite or not rigid (a
-    rotation, ``RᵀR = I`` and ``det R > 0`` within a tolerance of the dtype, over a bottom
-    row ``(0, 0, 0, 1)``).
-
-    Concrete poses are checked eagerly (ValueError); traced ones raise at run time through
-    `equinox.error_if`, also under `jit`.
-    """
-    if np.shape(T_world_cam) != (4, 4):
-        shape = np.shape(T_world_cam)
-        raise ValueError(f"{what} must be a 4x4 camera-to-world matrix, got shape {shape}")
-    given = getattr(T_world_cam, "dtype", np.float64)
-    tol = max(_rigid_tolerance(dtype), _rigid_tolerance(given))
-    if _is_concrete(T_world_cam):
-        t = np.asarray(T_world_cam, np.float64)
-        if not np.all(np.isfinite(t)):
-            raise ValueError(f"{what} is not finite:\n{t}")
-        err, det = _rigid_error(t)
-        if err > tol or det <= 0:
-            raise ValueError(
-                f"{what} is not a rigid transform (max |R^T R - I| or bottom-row error "
-                f"{err:.2e} > {tol:g}, or det R = {det:.3f} <= 0):\n{t}"
-            )
-    T = jnp.asarray(T_world_cam, dtype)
-    T = eqx.error_if(T, ~jnp.all(jnp.isfinite(T)), f"{what} is not finite")
-    err, det = _rigid_error(T)
-    return eqx.error_if(T, (err > tol) | (det <= 0), f"{what} is not a rigid transform")
+from checks import check_intrinsics as check_intrinsics  # re-exported for fusion, dynamic
+from checks import check_pose as check_pose
 
 
 def check_depth(depth: ArrayLike, dtype) -> Float[Array, "H W"]:

@@ -88,9 +88,17 @@ def read_pcd(path: str | Path) -> PCD:
     """Read a PCD file (v0.7 and v0.6; ascii, binary or binary_compressed).
 
     **Returns:** a `PCD` with every field as a numpy array.
+
+    **Raises:** `ValueError` naming the file and the reason for anything it cannot read
+    faithfully: no header, a malformed or inconsistent one (POINTS against WIDTH x HEIGHT,
+    field lists of different lengths), fewer or more ascii rows than POINTS, truncated or
+    corrupt binary data, no x, y, z fields.
     """
     raw = Path(path).read_bytes()
-    header, offset = _parse_header(raw)
+    try:
+        header, offset = _parse_header(raw)
+    except ValueError as err:
+        raise ValueError(f"{path}: not a PCD file ({err})") from err
     try:
         names = header["FIELDS"]
         sizes = [int(s) for s in header["SIZE"]]
@@ -101,6 +109,11 @@ def read_pcd(path: str | Path) -> PCD:
         encoding = header["DATA"][0].lower()
     except (KeyError, IndexError, ValueError) as err:
         raise ValueError(f"{path}: malformed PCD header ({err})") from err
+    if not (len(names) == len(sizes) == len(types) == len(counts)) or n != width * height or (
+            n < 0):
+        raise ValueError(f"{path}: inconsistent PCD header (FIELDS/SIZE/TYPE/COUNT of "
+                         f"{len(names)}/{len(sizes)}/{len(types)}/{len(counts)} entries, POINTS "
+                         f"{n}, WIDTH x HEIGHT {width} x {height})")
     dtypes = []
     for name, size, kind in zip(names, sizes, types, strict=True):
         if (kind, size) not in _TYPES:
@@ -109,8 +122,14 @@ def read_pcd(path: str | Path) -> PCD:
     viewpoint = tuple(float(v) for v in header.get("VIEWPOINT", "0 0 0 1 0 0 0".split()))
     fields: dict[str, np.ndarray] = {}
     if encoding == "ascii":
-        text = raw[offset:].decode("ascii")
-        table = np.loadtxt(text.splitlines(), dtype=np.float64, ndmin=2)[:n]
+        try:
+            text = raw[offset:].decode("ascii")
+            table = np.loadtxt(text.splitlines(), dtype=np.float64, ndmin=2)
+        except ValueError as err:
+            raise ValueError(f"{path}: unreadable ascii PCD data ({err})") from err
+        if table.shape != (n, sum(counts)) and not (n == 0 and table.size == 0):
+            raise ValueError(f"{path}: the header says {n} points of {sum(counts)} values, the "
+                             f"data holds {table.shape[0]} rows of {table.shape[1]}")
         col = 0
         for name, dt, c in zip(names, dtypes, counts, strict=True):
             values = table[:, col : col + c]
@@ -124,6 +143,9 @@ def read_pcd(path: str | Path) -> PCD:
         record = np.dtype(
             [(f"f{i}", dt, (c,)) for i, (dt, c) in enumerate(zip(dtypes, counts, strict=True))]
         )
+        if len(raw) - offset < n * record.itemsize:
+            raise ValueError(f"{path}: truncated binary PCD: {n} points need "
+                             f"{n * record.itemsize} bytes, the file holds {len(raw) - offset}")
         table = np.frombuffer(raw, record, count=n, offset=offset)
         for i, (name, c) in enumerate(zip(names, counts, strict=True)):
             values = np.ascontiguousarray(table[f"f{i}"])
@@ -131,8 +153,19 @@ def read_pcd(path: str | Path) -> PCD:
     elif encoding == "binary_compressed":
         from pose._lzf import lzf_decompress
 
+        if len(raw) - offset < 8:
+            raise ValueError(f"{path}: truncated binary_compressed PCD (no sizes)")
         compressed, size = np.frombuffer(raw, np.uint32, count=2, offset=offset)
-        data = lzf_decompress(raw[offset + 8 : offset + 8 + int(compressed)], int(size))
+        need = sum(dt.itemsize * c for dt, c in zip(dtypes, counts, strict=True)) * n
+        if len(raw) - offset - 8 < int(compressed) or int(size) != need:
+            raise ValueError(f"{path}: truncated or inconsistent binary_compressed PCD "
+                             f"({compressed} compressed bytes declared, "
+                             f"{len(raw) - offset - 8} present; {size} uncompressed, "
+                             f"{need} needed)")
+        try:
+            data = lzf_decompress(raw[offset + 8 : offset + 8 + int(compressed)], int(size))
+        except Exception as err:  # the decompressor's own error, whatever its type
+            raise ValueError(f"{path}: corrupt binary_compressed PCD ({err})") from err
         pos = 0
         for name, dt, c in zip(names, dtypes, counts, strict=True):
             nbytes = dt.itemsize * c * n

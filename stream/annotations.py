@@ -28,9 +28,12 @@ import struct
 import zlib
 from typing import NamedTuple
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+
+from checks import check_rotation, is_concrete
 
 __all__ = [
     "BOX_EDGES",
@@ -70,7 +73,7 @@ class BoxAnnotations(NamedTuple):
         """Checked annotations; class ids default to 0, scores to 1.
 
         **Raises:** `ValueError` for corners not of shape (N, 8, 3) or not finite, mismatched
-        lengths, or an unknown frame.
+        lengths, scores not finite, or an unknown frame.
         """
         corners = np.asarray(corners, np.float32)
         if corners.ndim != 3 or corners.shape[1:] != (8, 3):
@@ -85,6 +88,8 @@ class BoxAnnotations(NamedTuple):
         if class_id.shape != (n,) or score.shape != (n,):
             raise ValueError(f"class_id and score need shape ({n},), got {class_id.shape} and "
                              f"{score.shape}")
+        if not np.all(np.isfinite(score)):
+            raise ValueError(f"box scores must be finite, got {score}")
         if np.any(class_id < 0) or np.any(class_id > 65535):
             raise ValueError("class ids must fit an unsigned 16-bit integer")
         if frame not in FRAMES:
@@ -141,7 +146,19 @@ def box_corners(
 ) -> Float[Array, "8 3"]:
     """The 8 corners of an oriented box, ``c + R (s * h)`` with the signs ``s`` of corner ``i``
     given by its bits (see the module notes); `rotation`'s columns are the box axes. Vmap it for
-    many boxes."""
+    many boxes. **Raises:** `ValueError` (also under `jit`, when it runs) for half extents
+    that are not finite and >= 0, or a `rotation` that is not one."""
+    dtype = jnp.result_type(centre, half_extents, rotation, jnp.float32)
+    rotation = check_rotation(rotation, dtype, what="box rotation")
+    half_extents = jnp.asarray(half_extents, dtype)
+    if is_concrete(half_extents):
+        h = np.asarray(half_extents)
+        if h.shape != (3,) or not (np.all(np.isfinite(h)) and np.all(h >= 0)):
+            raise ValueError(f"box half extents must be 3 finite numbers >= 0, got {h}")
+    else:
+        half_extents = eqx.error_if(
+            half_extents, ~jnp.all(jnp.isfinite(half_extents) & (half_extents >= 0)),
+            "box half extents must be finite and >= 0")
     bits = (jnp.arange(8)[:, None] >> jnp.arange(3)[None, :]) & 1
     signs = (2 * bits - 1).astype(jnp.result_type(half_extents))
     return centre[None, :] + (signs * half_extents[None, :]) @ rotation.T
@@ -151,10 +168,14 @@ def points_in_box(points, corners, *, tol: float = 1e-6):
     """Which of `points` (P, 3) lie in the box of `corners` (8, 3) in `box_corners` order,
     within `tol` metres (numpy; a test and plotting helper)."""
     corners = np.asarray(corners, np.float64)
+    points = np.asarray(points, np.float64)
+    if corners.shape != (8, 3) or points.ndim != 2 or points.shape[1:] != (3,):
+        raise ValueError(f"points_in_box needs points (P, 3) and corners (8, 3), got "
+                         f"{points.shape} and {corners.shape}")
     origin = corners[0]
     axes = np.stack([corners[1] - origin, corners[2] - origin, corners[4] - origin])
     lengths = np.linalg.norm(axes, axis=1)
-    local = (np.asarray(points, np.float64) - origin) @ (axes / lengths[:, None]).T
+    local = (points - origin) @ (axes / lengths[:, None]).T
     return np.all((local >= -tol) & (local <= lengths + tol), axis=1)
 
 
@@ -173,7 +194,11 @@ def boxes_from_labels(
     """
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     lab = np.asarray(labels).reshape(-1)
-    ok = np.asarray(valid, bool).reshape(-1) & np.all(np.isfinite(pts), axis=1)
+    ok = np.asarray(valid, bool).reshape(-1)
+    if not (len(lab) == len(ok) == len(pts)):
+        raise ValueError(f"points, labels and valid must hold one entry a point, got "
+                         f"{len(pts)}, {len(lab)} and {len(ok)}")
+    ok = ok & np.all(np.isfinite(pts), axis=1)
     tens = lab // 10
     chosen = np.unique(tens[ok & (tens >= 2)]) if object_labels is None else object_labels
     corners, classes = [], []

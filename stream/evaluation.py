@@ -75,6 +75,12 @@ def depth_error(
 
 
 def psnr(reference, decoded) -> float:
-    """Peak signal-to-noise ratio of two uint8 images, dB (inf when equal)."""
+    """Peak signal-to-noise ratio of two uint8 images, dB (inf when equal).
+    **Raises:** `ValueError` for images of different shapes or not uint8."""
+    reference, decoded = np.asarray(reference), np.asarray(decoded)
+    if reference.shape != decoded.shape or reference.dtype != np.uint8 or (
+            decoded.dtype != np.uint8):
+        raise ValueError(f"psnr needs two uint8 images of one shape, got {reference.dtype} "
+                         f"{reference.shape} and {decoded.dtype} {decoded.shape}")
     mse = np.mean((np.asarray(decoded, np.float64) - np.asarray(reference, np.float64)) ** 2)
     return float("inf") if mse == 0 else float(10 * np.log10(255.0**2 / mse))

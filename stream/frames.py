@@ -19,7 +19,6 @@ from typing import NamedTuple
 import numpy as np
 from PIL import Image
 
-from optional_extras import require
 from stream.camera import RGBDCamera, primesense_camera
 from stream.codecs import depth_from_metres
 
@@ -62,14 +61,20 @@ def load_organised_pcd(
     metre (NaN points: 0), colour from the rgb(a) field (black where absent), labels if the file
     has `label_field`. `K` defaults to Kinect v1's (mOSD).
 
-    **Raises:** `ValueError` if the file is not an organised 640 x 480 cloud for the default `K`.
+    The file is read by `pose.read_pcd`, which refuses what it cannot read faithfully (a
+    missing or inconsistent header, fewer or more rows than it declares, truncated or corrupt
+    binary data), naming the file and the reason.
+
+    **Raises:** `FileNotFoundError`; `ValueError` for such a file, or one that is not an
+    organised 640 x 480 cloud for the default `K`.
     """
-    o3d = require("open3d")
+    from pose.io import read_pcd
+
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"point cloud not found: {path}")
-    cloud = o3d.t.io.read_point_cloud(str(path), remove_nan_points=False)
-    positions = cloud.point.positions.numpy()
+    pcd = read_pcd(path)
+    positions = np.stack([pcd.fields[k] for k in ("x", "y", "z")], -1).astype(np.float32)
     camera = primesense_camera(depth_scale)
     if K is not None:
         camera = RGBDCamera.create(K, camera.depth_shape, depth_scale=depth_scale)
@@ -78,13 +83,14 @@ def load_organised_pcd(
         raise ValueError(f"{path} holds {positions.shape[0]} points, not an organised "
                          f"{width}x{height} cloud")
     depth = depth_from_metres(positions[:, 2].reshape(height, width), depth_scale)
-    if "colors" in cloud.point:
-        colour = cloud.point.colors.numpy().reshape(height, width, 3).astype(np.uint8)
+    rgb = pcd.rgb
+    if rgb is not None:
+        colour = rgb.reshape(height, width, 3)
     else:
         colour = np.zeros((height, width, 3), np.uint8)
     labels = None
-    if label_field in cloud.point:
-        labels = cloud.point[label_field].numpy().reshape(height, width)
+    if label_field in pcd.fields:
+        labels = pcd.fields[label_field].reshape(height, width)
     return RGBDFrame(depth, colour, camera, labels, path.stem)
 
 

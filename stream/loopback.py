@@ -253,6 +253,8 @@ def run_loopback(
     if any(t.is_alive() for t in threads):
         errors.append("a thread did not stop within 3 s of the deadline")
 
+    if state["sent"] == 0:  # said first: the other errors follow from it
+        errors.insert(0, f"no frame was sent within timeout_s = {timeout_s} s")
     seqs = tuple(r["seq"] for r in received)
     elapsed = (received[-1]["done"] - start) if received else time.perf_counter() - start
     stopped = "error" if errors else state["sender_stop"]
@@ -286,6 +288,8 @@ def main(argv=None) -> int:
     parser.add_argument("--data-dir", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared" / "data")
     args = parser.parse_args(argv)
+    if args.frames < 1 or args.timeout <= 0 or args.fps < 0 or args.every < 1:
+        parser.error("--frames and --every must be >= 1, --timeout > 0, --fps >= 0")
     from stream.frames import load_organised_pcd, load_tum_frame, rescale_depth
 
     rgbd = args.data_dir / "pointclouds"
@@ -299,7 +303,7 @@ def main(argv=None) -> int:
     )  # fmt: skip
     for key, value in stats.summary().items():
         print(f"{key}: {value}")
-    return 0 if not stats.errors else 1
+    return 0 if not stats.errors and stats.received > 0 else 1
 
 
 if __name__ == "__main__":

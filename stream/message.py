@@ -135,13 +135,17 @@ def _camera(key: bytes, depth_shape, colour_shape, depth_scale: float) -> RGBDCa
     )
 
 
+def _check_stamps(seq, camera_id, capture_ns, send_ns) -> None:
+    for name, value, bits in (("seq", seq, 32), ("camera_id", camera_id, 16),
+                              ("capture_ns", capture_ns, 64), ("send_ns", send_ns, 64)):
+        if not 0 <= int(value) < 2**bits:
+            raise ValueError(f"{name} must fit an unsigned {bits}-bit integer, got {value}")
+
+
 def pack_message(message: FrameMessage) -> bytes:
     """The bytes of `message` (layout in the module notes)."""
     m = message
-    for name, value, bits in (("seq", m.seq, 32), ("camera_id", m.camera_id, 16),
-                              ("capture_ns", m.capture_ns, 64), ("send_ns", m.send_ns, 64)):
-        if not 0 <= int(value) < 2**bits:
-            raise ValueError(f"{name} must fit an unsigned {bits}-bit integer, got {value}")
+    _check_stamps(m.seq, m.camera_id, m.capture_ns, m.send_ns)
     for name, payload in (("depth", m.depth), ("colour", m.colour),
                           ("annotations", m.annotations)):
         if len(payload) > MAX_PAYLOAD:
@@ -230,8 +234,10 @@ def encode_frame(
     units, `colour` a `camera.colour_shape + (3,)` uint8 RGB image (ignored, and not sent, with
     `NoColour`), `boxes` optional annotations sent beside the frame.
 
-    **Raises:** `ValueError` for images that do not match the camera or the codecs.
+    **Raises:** `ValueError` for images that do not match the camera or the codecs, or a
+    sequence number, camera id or time that does not fit its field.
     """
+    _check_stamps(seq, camera_id, capture_ns, send_ns)
     depth = np.asarray(depth)
     if depth.shape != tuple(camera.depth_shape):
         raise ValueError(f"depth shape {depth.shape} is not the camera's {camera.depth_shape}")

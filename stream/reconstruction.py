@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, UInt8
 
+from checks import check_intrinsics, check_pose, check_positive, clear_errors
 from stream.camera import RGBDCamera
 
 __all__ = [
@@ -93,12 +94,16 @@ def _check_image(array, ndim: int, what: str) -> None:
         raise ValueError(f"{what} must have {ndim} dimensions, got shape {shape}")
 
 
+@clear_errors
 @jax.jit
 def depth_from_units(depth_units: Array, depth_scale: Float[Array, ""]) -> Float[Array, "H W"]:
-    """Metres from 16-bit depth units: ``d / depth_scale``, float32 (0 stays 0: no return)."""
-    return depth_units.astype(jnp.float32) / jnp.asarray(depth_scale, jnp.float32)
+    """Metres from 16-bit depth units: ``d / depth_scale``, float32 (0 stays 0: no return).
+    **Raises:** `ValueError` unless `depth_scale` is finite and > 0."""
+    scale = check_positive(jnp.asarray(depth_scale, jnp.float32), "depth_scale")
+    return depth_units.astype(jnp.float32) / scale
 
 
+@clear_errors
 @jax.jit
 def depth_to_points(
     depth: Float[Array, "H W"], K: Float[Array, "3 3"]
@@ -107,9 +112,13 @@ def depth_to_points(
 
     **Returns:** `points` `(H, W, 3)` in the depth camera's frame, 0 where invalid, and
     `valid` `(H, W)`: the depth is finite and positive. Differentiable in `depth` and `K`.
+
+    **Raises:** `ValueError` for a depth that is not 2-D, or a `K` that is not a finite
+    ``3 x 3`` with ``fx, fy > 0`` (checked when the compiled program runs: also under `jit`).
     """
     _check_image(depth, 2, "depth")
     dtype = jnp.result_type(depth, K, jnp.float32)
+    K = check_intrinsics(K, dtype)
     height, width = depth.shape
     v, u = jnp.meshgrid(jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype),
                         indexing="ij")
@@ -133,7 +142,10 @@ def project_points(
 ) -> tuple[Float[Array, "*shape 2"], Bool[Array, "*shape"]]:
     """Pixel coordinates ``(u, v)`` of camera-frame points and whether each is in front
     (``Z > 0``). Behind-camera points get ``(u, v) = (c_x, c_y)`` and finite gradients (the
-    double-`where`)."""
+    double-`where`). `K` is checked as in `depth_to_points`."""
+    if jnp.shape(points)[-1:] != (3,):
+        raise ValueError(f"points must have shape (..., 3), got {jnp.shape(points)}")
+    K = check_intrinsics(K, jnp.result_type(points, K, jnp.float32))
     z = points[..., 2]
     in_front = z > 0
     z_safe = jnp.where(in_front, z, 1)
@@ -142,6 +154,7 @@ def project_points(
     return jnp.stack([u, v], axis=-1), in_front
 
 
+@clear_errors
 @jax.jit
 def register_colour(
     points: Float[Array, "*shape 3"],
@@ -156,6 +169,9 @@ def register_colour(
     point is valid, in front of the colour camera and projects inside the colour image.
     """
     _check_image(colour, 3, "colour")
+    if colour.shape[-1] != 3 or colour.dtype != jnp.uint8:
+        raise ValueError(f"colour must be an (H, W, 3) uint8 image, got {colour.dtype} "
+                         f"{colour.shape}")
     height, width = colour.shape[:2]
     uv, in_front = project_points(transform_points(T_colour_depth, points), K_colour)
     col = jnp.floor(uv[..., 0] + 0.5)
@@ -168,6 +184,7 @@ def register_colour(
     return jnp.where(has_colour[..., None], colours, jnp.zeros_like(colours)), has_colour
 
 
+@clear_errors
 @jax.jit
 def reconstruct(
     camera: RGBDCamera, depth_units: Array, colour: UInt8[Array, "Hc Wc 3"] | None = None
@@ -199,15 +216,19 @@ def reconstruct(
     return ColouredCloud(points, valid, colours, has_colour)
 
 
+@clear_errors
 @jax.jit
 def to_world(cloud: ColouredCloud, T_world_cam: Float[Array, "4 4"]) -> ColouredCloud:
     """`cloud` moved from its camera frame to the world frame by the pose `T_world_cam`;
-    invalid points stay 0."""
+    invalid points stay 0. **Raises:** `ValueError` unless `T_world_cam` is a finite rigid
+    transform (also under `jit`)."""
+    T_world_cam = check_pose(T_world_cam, cloud.points.dtype)
     points = transform_points(T_world_cam, cloud.points)
     points = jnp.where(cloud.valid[..., None], points, 0)
     return eqx.tree_at(lambda c: c.points, cloud, points)
 
 
+@clear_errors
 @jax.jit
 def reconstruct_world(
     camera: RGBDCamera, depth_units: Array, colour: UInt8[Array, "Hc Wc 3"] | None = None
