@@ -17,8 +17,10 @@ program that jits it again inside its own `jax.jit` sees JAX's wrapper).
 
 from __future__ import annotations
 
+import collections
 import functools
 import re
+import threading
 
 import equinox as eqx
 import jax
@@ -42,16 +44,45 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def check_intrinsics(K, dtype, *, what: str = "intrinsics K"):
+# jax arrays already found valid, by rule and identity (they are immutable; the entry keeps
+# the array alive, so its id is not reused while cached): a camera reused frame after frame
+# is read back to the host once, not on every call.
+_VALID: collections.OrderedDict = collections.OrderedDict()
+_VALID_LOCK = threading.Lock()
+
+
+def _known_valid(rule: str, x) -> bool:
+    if not isinstance(x, jax.Array):
+        return False
+    with _VALID_LOCK:
+        hit = _VALID.get((rule, id(x)))
+        if hit is not None and hit is x:
+            _VALID.move_to_end((rule, id(x)))
+            return True
+    return False
+
+
+def _remember_valid(rule: str, x) -> None:
+    if isinstance(x, jax.Array):
+        with _VALID_LOCK:
+            _VALID[(rule, id(x))] = x
+            while len(_VALID) > 256:
+                _VALID.popitem(last=False)
+
+
+def check_intrinsics(K, dtype, *, what: str = "intrinsics K", convert: bool = True):
     """`K` as a `(3, 3)` array of `dtype`; a clear error for a wrong shape, a non-finite entry
-    or ``fx, fy <= 0`` (which would mirror or empty a frame)."""
+    or ``fx, fy <= 0`` (which would mirror or empty a frame). With ``convert=False`` a
+    concrete `K` is only checked (None is returned)."""
     if np.shape(K) != (3, 3):
         raise ValueError(f"{what} must have shape (3, 3), got {np.shape(K)}")
     if is_concrete(K):
-        k = np.asarray(K, np.float64)
-        if not (np.all(np.isfinite(k)) and k[0, 0] > 0 and k[1, 1] > 0):
-            raise ValueError(f"{what} must be finite with fx, fy > 0, got\n{k}")
-        return jnp.asarray(K, dtype)
+        if not _known_valid("K", K):
+            k = np.asarray(K, np.float64)
+            if not (np.all(np.isfinite(k)) and k[0, 0] > 0 and k[1, 1] > 0):
+                raise ValueError(f"{what} must be finite with fx, fy > 0, got\n{k}")
+            _remember_valid("K", K)
+        return jnp.asarray(K, dtype) if convert else None
     K = jnp.asarray(K, dtype)
     bad = ~jnp.all(jnp.isfinite(K)) | (K[0, 0] <= 0) | (K[1, 1] <= 0)
     return eqx.error_if(K, bad, f"{what} must be finite with fx, fy > 0")
@@ -74,23 +105,29 @@ def rigid_tolerance(dtype) -> float:
     return 1e-3 if np.dtype(dtype) == np.float32 else 1e-6
 
 
-def check_pose(T, dtype, *, what: str = "T_world_cam"):
+def check_pose(T, dtype, *, what: str = "T_world_cam", convert: bool = True):
     """The pose as a `(4, 4)` array of `dtype`; a clear error when it is not finite or not
-    rigid (`rigid_error` beyond `rigid_tolerance` of the dtype, or ``det R <= 0``)."""
+    rigid (`rigid_error` beyond `rigid_tolerance` of the dtype, or ``det R <= 0``). With
+    ``convert=False`` a concrete `T` is only checked (None is returned)."""
     if np.shape(T) != (4, 4):
         raise ValueError(f"{what} must be a 4x4 rigid transform, got shape {np.shape(T)}")
     given = getattr(T, "dtype", np.float64)
     tol = max(rigid_tolerance(dtype), rigid_tolerance(given))
     if is_concrete(T):
-        t = np.asarray(T, np.float64)
-        if not np.all(np.isfinite(t)):
-            raise ValueError(f"{what} is not finite:\n{t}")
-        err, det = rigid_error(t)
-        if err > tol or det <= 0:
-            raise ValueError(
-                f"{what} is not a rigid transform (max |R^T R - I| or bottom-row error "
-                f"{err:.2e} > {tol:g}, or det R = {det:.3f} <= 0):\n{t}"
-            )
+        rule = f"T{tol:g}"
+        if not _known_valid(rule, T):
+            t = np.asarray(T, np.float64)
+            if not np.all(np.isfinite(t)):
+                raise ValueError(f"{what} is not finite:\n{t}")
+            err, det = rigid_error(t)
+            if err > tol or det <= 0:
+                raise ValueError(
+                    f"{what} is not a rigid transform (max |R^T R - I| or bottom-row error "
+                    f"{err:.2e} > {tol:g}, or det R = {det:.3f} <= 0):\n{t}"
+                )
+            _remember_valid(rule, T)
+        if not convert:
+            return None
     T = jnp.asarray(T, dtype)
     T = eqx.error_if(T, ~jnp.all(jnp.isfinite(T)), f"{what} is not finite")
     err, det = rigid_error(T)
@@ -110,9 +147,11 @@ def check_rotation(R, dtype, *, what: str = "rotation"):
 def check_positive(x, what: str):
     """`x` (a number or an array), each entry finite and ``> 0``; a clear error otherwise."""
     if is_concrete(x):
-        v = np.asarray(x, np.float64)
-        if not (np.all(np.isfinite(v)) and np.all(v > 0)):
-            raise ValueError(f"{what} must be finite and > 0, got {v}")
+        if not _known_valid("positive", x):
+            v = np.asarray(x, np.float64)
+            if not (np.all(np.isfinite(v)) and np.all(v > 0)):
+                raise ValueError(f"{what} must be finite and > 0, got {v}")
+            _remember_valid("positive", x)
         return x
     return eqx.error_if(x, ~jnp.all(jnp.isfinite(x) & (x > 0)), f"{what} must be finite and > 0")
 

@@ -1,10 +1,15 @@
 """Benchmark: what the input checks cost on the jitted hot paths (`stream`; target < 2 %).
 
-Each path is timed as the package ships it (the checks of `checks`: `equinox.error_if` on the
-intrinsics, the pose, the depth scale, traced inside the compiled program) and with the checks
-replaced by the identity before anything compiles: each arm in its own fresh process, the arms
-alternating for `--rounds` rounds, the paths interleaved within a process
-(`_machine.interleaved_median_times`), on the real TUM RGB-D frame; the median over rounds.
+The package's entry points check concrete calibration eagerly (numpy, before the compiled
+program runs) and compile their program without checks; a caller's own `jit` gets the checks
+inside its program (`equinox.error_if`). Three arms per path, in one process, the calls
+interleaved (`_machine.interleaved_median_times`), on the real TUM RGB-D frame:
+
+- **entry point**: the public function as a user calls it (eager checks + the program);
+- **no checks**: the same compiled program called directly (`traced_checks=False`): the floor;
+- **checks traced**: the program with the checks inside (`traced_checks=True`): what a
+  caller's own `jit` pays.
+
 Times include the `block_until_ready` of the result, not compilation (a warm-up call each).
 
     python benchmarks/validation.py --json validation.json
@@ -13,9 +18,6 @@ Times include the `block_until_ready` of the result, not compilation (a warm-up 
 from __future__ import annotations
 
 import argparse
-import json
-import statistics
-import subprocess
 import sys
 from pathlib import Path
 
@@ -28,84 +30,56 @@ sys.path.insert(0, str(ROOT))
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", choices=["cpu", "gpu"], default="cpu")
-    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--data-dir", type=Path,
                         default=ROOT.parent / "shared" / "data" / "pointclouds")
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--rounds", type=int, default=3, help="processes an arm")
-    parser.add_argument("--arm", choices=["checked", "unchecked"], default=None,
-                        help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
 
-def paths(frame):
-    """The hot paths, as fresh jitted functions of the module's Python code (so that a run
-    after patching the checks compiles without them)."""
-    import jax
-    import jax.numpy as jnp
-
-    import stream.reconstruction as R
-
-    camera, depth, colour = frame.camera, jnp.asarray(frame.depth), jnp.asarray(frame.colour)
-    T = jnp.asarray([[0.0, -1, 0, 0.5], [1, 0, 0, -0.2], [0, 0, 1, 1.1], [0, 0, 0, 1]])
-    raw = {name: getattr(R, name).__wrapped__.__wrapped__
-           for name in ("reconstruct", "reconstruct_world", "to_world", "depth_from_units")}
-    cloud = R.reconstruct(camera, depth, colour)
-    return {
-        "reconstruct, mono (MC-PC)": (jax.jit(raw["reconstruct"]), (camera, depth, None)),
-        "reconstruct, colour (C-PC)": (jax.jit(raw["reconstruct"]), (camera, depth, colour)),
-        "reconstruct_world, colour": (jax.jit(raw["reconstruct_world"]), (camera, depth, colour)),
-        "to_world": (jax.jit(raw["to_world"]), (cloud, T)),
-        "depth_from_units": (jax.jit(raw["depth_from_units"]), (depth, jnp.asarray(1000.0))),
-    }
-
-
-def arm(args) -> dict:
-    """One arm in this process: the median ms of each path, checks patched out or not."""
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    _machine.use_platform(args.device)
     import jax
     import jax.numpy as jnp
 
     import stream.reconstruction as R
     from stream import load_tum_frame, rescale_depth
 
-    if args.arm == "unchecked":  # before anything compiles
-        R.check_intrinsics = lambda K, dtype, **_: jnp.asarray(K, dtype)
-        R.check_pose = lambda T, dtype, **_: jnp.asarray(T, dtype)
-        R.check_positive = lambda x, what: x
+    info = _machine.machine_info("stream", "checks.py", "benchmarks/validation.py")
+    _machine.print_info(info)
     folder = args.data_dir / "open3d_testdata"
     frame = rescale_depth(load_tum_frame(folder / "TUM_color.png", folder / "TUM_depth.png"),
                           1000.0)
-    calls = {name: (lambda f=f, a=a: jax.block_until_ready(f(*a)))
-             for name, (f, a) in paths(frame).items()}
+    camera, depth, colour = frame.camera, jnp.asarray(frame.depth), jnp.asarray(frame.colour)
+    T = jnp.asarray([[0.0, -1, 0, 0.5], [1, 0, 0, -0.2], [0, 0, 1, 1.1], [0, 0, 0, 1]])
+    cloud = R.reconstruct(camera, depth, colour)
+    scale = jnp.asarray(1000.0)
+    paths = {
+        "reconstruct, mono (MC-PC)": (R.reconstruct, R._reconstruct_jit, (camera, depth, None)),
+        "reconstruct, colour (C-PC)": (R.reconstruct, R._reconstruct_jit,
+                                       (camera, depth, colour)),
+        "reconstruct_world, colour": (R.reconstruct_world, R._reconstruct_world,
+                                      (camera, depth, colour)),
+        "to_world": (R.to_world, R._to_world_jit, (cloud, T)),
+        "depth_from_units": (R.depth_from_units, R._depth_from_units, (depth, scale)),
+    }
+    calls = {}
+    for name, (entry, core, a) in paths.items():
+        # the floor first: the first call of a round pays for the last round's garbage
+        calls[f"{name}|none"] = lambda f=core, a=a: jax.block_until_ready(f(*a, False))
+        calls[f"{name}|entry"] = lambda f=entry, a=a: jax.block_until_ready(f(*a))
+        calls[f"{name}|traced"] = lambda f=core, a=a: jax.block_until_ready(f(*a, True))
     times = _machine.interleaved_median_times(calls, args.repeats)
-    return {name: 1e3 * t for name, t in times.items()}
-
-
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    _machine.use_platform(args.device)
-    if args.arm is not None:
-        print(json.dumps(arm(args)))
-        return 0
-    info = _machine.machine_info("stream", "checks.py", "benchmarks/validation.py")
-    _machine.print_info(info)
-    runs = {"checked": [], "unchecked": []}
-    for _ in range(args.rounds):  # the arms alternate, one fresh process each
-        for name in runs:
-            out = subprocess.run(
-                [sys.executable, __file__, "--arm", name, "--repeats", str(args.repeats),
-                 "--device", args.device, "--data-dir", str(args.data_dir)],
-                capture_output=True, text=True, check=True).stdout
-            runs[name].append(json.loads(out.strip().splitlines()[-1]))
     rows = []
-    for path in runs["checked"][0]:
-        c = statistics.median(r[path] for r in runs["checked"])
-        u = statistics.median(r[path] for r in runs["unchecked"])
-        rows.append({"path": path, "checked_ms": c, "unchecked_ms": u,
-                     "overhead_percent": 100 * (c / u - 1)})
-        print(f"{path}: {c:.3f} ms checked, {u:.3f} ms unchecked, {100 * (c / u - 1):+.1f} %",
-              flush=True)
-    _machine.write_json(args.json, {"machine": info, "rows": rows, "runs": runs})
+    for name in paths:
+        e, n, t = (1e3 * times[f"{name}|{k}"] for k in ("entry", "none", "traced"))
+        rows.append({"path": name, "entry_ms": e, "no_checks_ms": n, "traced_ms": t,
+                     "entry_overhead_percent": 100 * (e / n - 1),
+                     "traced_overhead_percent": 100 * (t / n - 1)})
+        print(f"{name}: entry point {e:.3f} ms, no checks {n:.3f} ms ({100 * (e / n - 1):+.1f} "
+              f"%), checks traced {t:.3f} ms ({100 * (t / n - 1):+.1f} %)", flush=True)
+    _machine.write_json(args.json, {"machine": info, "rows": rows})
     return 0
 
 

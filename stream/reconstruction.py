@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, UInt8
 
-from checks import check_intrinsics, check_pose, check_positive, clear_errors
+from checks import check_intrinsics, check_pose, check_positive, clear_errors, is_concrete
 from stream.camera import RGBDCamera
 
 __all__ = [
@@ -94,17 +94,32 @@ def _check_image(array, ndim: int, what: str) -> None:
         raise ValueError(f"{what} must have {ndim} dimensions, got shape {shape}")
 
 
-@clear_errors
-@jax.jit
-def depth_from_units(depth_units: Array, depth_scale: Float[Array, ""]) -> Float[Array, "H W"]:
-    """Metres from 16-bit depth units: ``d / depth_scale``, float32 (0 stays 0: no return).
-    **Raises:** `ValueError` unless `depth_scale` is finite and > 0."""
-    scale = check_positive(jnp.asarray(depth_scale, jnp.float32), "depth_scale")
+def _traced(*values) -> bool:
+    """Whether a check must go inside the compiled program (some value is a tracer of the
+    caller's `jit`); concrete values are checked eagerly, before it runs, at no cost to it."""
+    return not all(is_concrete(v) for v in jax.tree.leaves(values))
+
+
+@functools.partial(jax.jit, static_argnames="traced_checks")
+def _depth_from_units(depth_units, depth_scale, traced_checks):
+    scale = jnp.asarray(depth_scale, jnp.float32)
+    if traced_checks:
+        scale = check_positive(scale, "depth_scale")
     return depth_units.astype(jnp.float32) / scale
 
 
 @clear_errors
-@jax.jit
+def depth_from_units(depth_units: Array, depth_scale: Float[Array, ""]) -> Float[Array, "H W"]:
+    """Metres from 16-bit depth units: ``d / depth_scale``, float32 (0 stays 0: no return).
+    **Raises:** `ValueError` unless `depth_scale` is finite and > 0 (eagerly, or when the
+    compiled program runs for a traced scale)."""
+    traced = _traced(depth_scale)
+    if not traced:
+        check_positive(depth_scale, "depth_scale")
+    return _depth_from_units(depth_units, depth_scale, traced)
+
+
+@clear_errors
 def depth_to_points(
     depth: Float[Array, "H W"], K: Float[Array, "3 3"]
 ) -> tuple[Float[Array, "H W 3"], Bool[Array, "H W"]]:
@@ -114,11 +129,19 @@ def depth_to_points(
     `valid` `(H, W)`: the depth is finite and positive. Differentiable in `depth` and `K`.
 
     **Raises:** `ValueError` for a depth that is not 2-D, or a `K` that is not a finite
-    ``3 x 3`` with ``fx, fy > 0`` (checked when the compiled program runs: also under `jit`).
+    ``3 x 3`` with ``fx, fy > 0`` (eagerly; inside a caller's `jit`, when it runs).
     """
     _check_image(depth, 2, "depth")
+    traced = _traced(K)
+    if not traced:
+        check_intrinsics(K, np.float64, convert=False)
+    return _depth_to_points_jit(depth, K, traced)
+
+
+def _depth_to_points(depth, K, traced_checks):
+    _check_image(depth, 2, "depth")
     dtype = jnp.result_type(depth, K, jnp.float32)
-    K = check_intrinsics(K, dtype)
+    K = check_intrinsics(K, dtype) if traced_checks else jnp.asarray(K, dtype)
     height, width = depth.shape
     v, u = jnp.meshgrid(jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype),
                         indexing="ij")
@@ -127,6 +150,9 @@ def depth_to_points(
     x = (u - K[0, 2]) / K[0, 0] * z
     y = (v - K[1, 2]) / K[1, 1] * z
     return jnp.stack([x, y, z], axis=-1), valid
+
+
+_depth_to_points_jit = jax.jit(_depth_to_points, static_argnames="traced_checks")
 
 
 def transform_points(T: Float[Array, "4 4"], points: Float[Array, "*shape 3"]) -> Array:
@@ -145,7 +171,10 @@ def project_points(
     double-`where`). `K` is checked as in `depth_to_points`."""
     if jnp.shape(points)[-1:] != (3,):
         raise ValueError(f"points must have shape (..., 3), got {jnp.shape(points)}")
-    K = check_intrinsics(K, jnp.result_type(points, K, jnp.float32))
+    return _project(points, check_intrinsics(K, jnp.result_type(points, K, jnp.float32)))
+
+
+def _project(points, K):
     z = points[..., 2]
     in_front = z > 0
     z_safe = jnp.where(in_front, z, 1)
@@ -155,7 +184,6 @@ def project_points(
 
 
 @clear_errors
-@jax.jit
 def register_colour(
     points: Float[Array, "*shape 3"],
     valid: Bool[Array, "*shape"],
@@ -167,13 +195,28 @@ def register_colour(
 
     **Returns:** `colours` (same dtype as `colour`, 0 where uncoloured) and `has_colour`: the
     point is valid, in front of the colour camera and projects inside the colour image.
+
+    **Raises:** `ValueError` for a colour image that is not `(H, W, 3)` uint8, `K_colour` as
+    `depth_to_points`' `K`, a `T_colour_depth` that is not finite and rigid.
     """
+    traced = _traced(K_colour, T_colour_depth)
+    if not traced:
+        check_intrinsics(K_colour, np.float64, what="K_colour", convert=False)
+        check_pose(T_colour_depth, np.float64, what="T_colour_depth", convert=False)
+    return _register_colour_jit(points, valid, colour, K_colour, T_colour_depth, traced)
+
+
+def _register_colour(points, valid, colour, K_colour, T_colour_depth, traced_checks):
     _check_image(colour, 3, "colour")
     if colour.shape[-1] != 3 or colour.dtype != jnp.uint8:
         raise ValueError(f"colour must be an (H, W, 3) uint8 image, got {colour.dtype} "
                          f"{colour.shape}")
     height, width = colour.shape[:2]
-    uv, in_front = project_points(transform_points(T_colour_depth, points), K_colour)
+    dtype = jnp.result_type(points, K_colour, jnp.float32)
+    if traced_checks:
+        K_colour = check_intrinsics(K_colour, dtype, what="K_colour")
+        T_colour_depth = check_pose(T_colour_depth, dtype, what="T_colour_depth")
+    uv, in_front = _project(transform_points(T_colour_depth, points), K_colour)
     col = jnp.floor(uv[..., 0] + 0.5)
     row = jnp.floor(uv[..., 1] + 0.5)
     inside = (col >= 0) & (col <= width - 1) & (row >= 0) & (row <= height - 1)
@@ -184,8 +227,25 @@ def register_colour(
     return jnp.where(has_colour[..., None], colours, jnp.zeros_like(colours)), has_colour
 
 
+_register_colour_jit = jax.jit(_register_colour, static_argnames="traced_checks")
+
+
+def _check_camera(camera: RGBDCamera, pose: bool) -> bool:
+    """Eager checks of a concrete camera's calibration; whether they must be traced instead."""
+    arrays = (camera.K_depth, camera.K_colour, camera.T_colour_depth, camera.depth_scale,
+              *((camera.T_world_depth,) if pose else ()))
+    if _traced(*arrays):
+        return True
+    check_intrinsics(camera.K_depth, np.float64, what="K_depth", convert=False)
+    check_intrinsics(camera.K_colour, np.float64, what="K_colour", convert=False)
+    check_pose(camera.T_colour_depth, np.float64, what="T_colour_depth", convert=False)
+    check_positive(camera.depth_scale, "depth_scale")
+    if pose:
+        check_pose(camera.T_world_depth, np.float64, what="T_world_depth", convert=False)
+    return False
+
+
 @clear_errors
-@jax.jit
 def reconstruct(
     camera: RGBDCamera, depth_units: Array, colour: UInt8[Array, "Hc Wc 3"] | None = None
 ) -> ColouredCloud:
@@ -196,13 +256,24 @@ def reconstruct(
     `(Hc, Wc, 3)` uint8 RGB, or None for a mono-coloured cloud (MC-PC: `has_colour` all false).
 
     **Returns:** a `ColouredCloud` of shape `camera.depth_shape`.
+
+    **Raises:** `ValueError` for images of other shapes than the camera's, and a calibration
+    that is not one (the rules of `depth_to_points`, `register_colour`, a positive depth
+    scale), eagerly, or inside a caller's `jit` when it runs.
     """
+    return _reconstruct_jit(camera, depth_units, colour, _check_camera(camera, False))
+
+
+def _reconstruct(camera, depth_units, colour, traced_checks):
     if tuple(jnp.shape(depth_units)) != tuple(camera.depth_shape):
         raise ValueError(f"depth shape {jnp.shape(depth_units)} is not the camera's "
                          f"{camera.depth_shape}")
     depth = depth_units.astype(jnp.result_type(camera.K_depth, jnp.float32))
-    depth = depth / camera.depth_scale.astype(depth.dtype)
-    points, valid = depth_to_points(depth, camera.K_depth)
+    scale = camera.depth_scale.astype(depth.dtype)
+    if traced_checks:
+        scale = check_positive(scale, "depth_scale")
+    depth = depth / scale
+    points, valid = _depth_to_points(depth, camera.K_depth, traced_checks)
     if colour is None:
         colours = jnp.zeros((*valid.shape, 3), jnp.uint8)
         has_colour = jnp.zeros_like(valid)
@@ -210,31 +281,53 @@ def reconstruct(
         if tuple(jnp.shape(colour))[:2] != tuple(camera.colour_shape):
             raise ValueError(f"colour shape {jnp.shape(colour)} is not the camera's "
                              f"{camera.colour_shape}")
-        colours, has_colour = register_colour(
-            points, valid, colour, camera.K_colour, camera.T_colour_depth
+        colours, has_colour = _register_colour(
+            points, valid, colour, camera.K_colour, camera.T_colour_depth, traced_checks
         )
     return ColouredCloud(points, valid, colours, has_colour)
 
 
+_reconstruct_jit = jax.jit(_reconstruct, static_argnames="traced_checks")
+
+
 @clear_errors
-@jax.jit
 def to_world(cloud: ColouredCloud, T_world_cam: Float[Array, "4 4"]) -> ColouredCloud:
     """`cloud` moved from its camera frame to the world frame by the pose `T_world_cam`;
     invalid points stay 0. **Raises:** `ValueError` unless `T_world_cam` is a finite rigid
-    transform (also under `jit`)."""
-    T_world_cam = check_pose(T_world_cam, cloud.points.dtype)
+    transform (eagerly, or inside a caller's `jit` when it runs)."""
+    traced = _traced(T_world_cam)
+    if not traced:
+        check_pose(T_world_cam, np.float64, convert=False)
+    return _to_world_jit(cloud, T_world_cam, traced)
+
+
+def _to_world(cloud, T_world_cam, traced_checks):
+    if np.shape(T_world_cam) != (4, 4):
+        raise ValueError(f"T_world_cam must be a 4x4 rigid transform, got shape "
+                         f"{np.shape(T_world_cam)}")
+    if traced_checks:
+        T_world_cam = check_pose(T_world_cam, cloud.points.dtype)
     points = transform_points(T_world_cam, cloud.points)
     points = jnp.where(cloud.valid[..., None], points, 0)
     return eqx.tree_at(lambda c: c.points, cloud, points)
 
 
+_to_world_jit = jax.jit(_to_world, static_argnames="traced_checks")
+
+
+@functools.partial(jax.jit, static_argnames="traced_checks")
+def _reconstruct_world(camera, depth_units, colour, traced_checks):
+    cloud = _reconstruct(camera, depth_units, colour, traced_checks)
+    return _to_world(cloud, camera.T_world_depth, traced_checks)
+
+
 @clear_errors
-@jax.jit
 def reconstruct_world(
     camera: RGBDCamera, depth_units: Array, colour: UInt8[Array, "Hc Wc 3"] | None = None
 ) -> ColouredCloud:
-    """`reconstruct` then `to_world` with the camera's own pose `camera.T_world_depth`."""
-    return to_world(reconstruct(camera, depth_units, colour), camera.T_world_depth)
+    """`reconstruct` then `to_world` with the camera's own pose `camera.T_world_depth` (its
+    checks, and the pose's)."""
+    return _reconstruct_world(camera, depth_units, colour, _check_camera(camera, True))
 
 
 def fuse_clouds(*clouds: ColouredCloud) -> ColouredCloud:
