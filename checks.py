@@ -34,6 +34,8 @@ __all__ = [
     "check_rotation",
     "clear_errors",
     "is_concrete",
+    "known_valid",
+    "remember_valid",
     "rigid_error",
     "rigid_tolerance",
 ]
@@ -51,8 +53,18 @@ _VALID: collections.OrderedDict = collections.OrderedDict()
 _VALID_LOCK = threading.Lock()
 
 
-def _known_valid(rule: str, x) -> bool:
-    if not isinstance(x, jax.Array):
+def _immutable(x) -> bool:
+    """A jax array, or an equinox module holding only jax arrays (and static fields)."""
+    if isinstance(x, jax.Array):
+        return True
+    return isinstance(x, eqx.Module) and all(isinstance(leaf, jax.Array)
+                                             for leaf in jax.tree.leaves(x))
+
+
+def known_valid(rule: str, x) -> bool:
+    """Whether `x` (immutable: a jax array or a module of them) passed the check `rule`
+    before (the same object)."""
+    if not _immutable(x):
         return False
     with _VALID_LOCK:
         hit = _VALID.get((rule, id(x)))
@@ -62,8 +74,9 @@ def _known_valid(rule: str, x) -> bool:
     return False
 
 
-def _remember_valid(rule: str, x) -> None:
-    if isinstance(x, jax.Array):
+def remember_valid(rule: str, x) -> None:
+    """Remember that `x` passed the check `rule` (immutable objects only; the last 256)."""
+    if _immutable(x):
         with _VALID_LOCK:
             _VALID[(rule, id(x))] = x
             while len(_VALID) > 256:
@@ -77,11 +90,11 @@ def check_intrinsics(K, dtype, *, what: str = "intrinsics K", convert: bool = Tr
     if np.shape(K) != (3, 3):
         raise ValueError(f"{what} must have shape (3, 3), got {np.shape(K)}")
     if is_concrete(K):
-        if not _known_valid("K", K):
+        if not known_valid("K", K):
             k = np.asarray(K, np.float64)
             if not (np.all(np.isfinite(k)) and k[0, 0] > 0 and k[1, 1] > 0):
                 raise ValueError(f"{what} must be finite with fx, fy > 0, got\n{k}")
-            _remember_valid("K", K)
+            remember_valid("K", K)
         return jnp.asarray(K, dtype) if convert else None
     K = jnp.asarray(K, dtype)
     bad = ~jnp.all(jnp.isfinite(K)) | (K[0, 0] <= 0) | (K[1, 1] <= 0)
@@ -115,7 +128,7 @@ def check_pose(T, dtype, *, what: str = "T_world_cam", convert: bool = True):
     tol = max(rigid_tolerance(dtype), rigid_tolerance(given))
     if is_concrete(T):
         rule = f"T{tol:g}"
-        if not _known_valid(rule, T):
+        if not known_valid(rule, T):
             t = np.asarray(T, np.float64)
             if not np.all(np.isfinite(t)):
                 raise ValueError(f"{what} is not finite:\n{t}")
@@ -125,7 +138,7 @@ def check_pose(T, dtype, *, what: str = "T_world_cam", convert: bool = True):
                     f"{what} is not a rigid transform (max |R^T R - I| or bottom-row error "
                     f"{err:.2e} > {tol:g}, or det R = {det:.3f} <= 0):\n{t}"
                 )
-            _remember_valid(rule, T)
+            remember_valid(rule, T)
         if not convert:
             return None
     T = jnp.asarray(T, dtype)
@@ -147,11 +160,11 @@ def check_rotation(R, dtype, *, what: str = "rotation"):
 def check_positive(x, what: str):
     """`x` (a number or an array), each entry finite and ``> 0``; a clear error otherwise."""
     if is_concrete(x):
-        if not _known_valid("positive", x):
+        if not known_valid("positive", x):
             v = np.asarray(x, np.float64)
             if not (np.all(np.isfinite(v)) and np.all(v > 0)):
                 raise ValueError(f"{what} must be finite and > 0, got {v}")
-            _remember_valid("positive", x)
+            remember_valid("positive", x)
         return x
     return eqx.error_if(x, ~jnp.all(jnp.isfinite(x) & (x > 0)), f"{what} must be finite and > 0")
 

@@ -36,7 +36,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, UInt8
 
-from checks import check_intrinsics, check_pose, check_positive, clear_errors, is_concrete
+from checks import (
+    check_intrinsics,
+    check_pose,
+    check_positive,
+    clear_errors,
+    is_concrete,
+    known_valid,
+    remember_valid,
+)
 from stream.camera import RGBDCamera
 
 __all__ = [
@@ -232,6 +240,9 @@ _register_colour_jit = jax.jit(_register_colour, static_argnames="traced_checks"
 
 def _check_camera(camera: RGBDCamera, pose: bool) -> bool:
     """Eager checks of a concrete camera's calibration; whether they must be traced instead."""
+    rule = "camera with pose" if pose else "camera"
+    if known_valid(rule, camera):  # the same camera as a frame before
+        return False
     arrays = (camera.K_depth, camera.K_colour, camera.T_colour_depth, camera.depth_scale,
               *((camera.T_world_depth,) if pose else ()))
     if _traced(*arrays):
@@ -242,6 +253,7 @@ def _check_camera(camera: RGBDCamera, pose: bool) -> bool:
     check_positive(camera.depth_scale, "depth_scale")
     if pose:
         check_pose(camera.T_world_depth, np.float64, what="T_world_depth", convert=False)
+    remember_valid(rule, camera)
     return False
 
 
