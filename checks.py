@@ -32,6 +32,7 @@ __all__ = [
     "check_pose",
     "check_positive",
     "check_rotation",
+    "check_true",
     "clear_errors",
     "is_concrete",
     "known_valid",
@@ -167,6 +168,17 @@ def check_positive(x, what: str):
             remember_valid("positive", x)
         return x
     return eqx.error_if(x, ~jnp.all(jnp.isfinite(x) & (x > 0)), f"{what} must be finite and > 0")
+
+
+def check_true(ok, message: str, x=None):
+    """A rule on values that may be traced: `ok` (a bool, or a boolean array, all true) or a
+    `ValueError` with `message` (through `equinox.error_if` on `x` when traced; `x` returned)."""
+    if is_concrete(ok):
+        if not bool(np.all(np.asarray(ok))):
+            raise ValueError(message)
+        return x
+    target = jnp.asarray(0) if x is None else x
+    return eqx.error_if(target, ~jnp.all(ok), message)
 
 
 _EQX = re.compile(r"EquinoxRuntimeError: (.+?)(?:\n|$)")

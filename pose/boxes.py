@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from checks import check_rotation, check_true
 from pose.pca import PCAFrame
 
 __all__ = [
@@ -55,8 +56,17 @@ class OrientedBox(eqx.Module):
 
 
 def make_box(center, rotation, extent) -> OrientedBox:
-    """An `OrientedBox` from array-likes (no checks beyond shapes)."""
-    return OrientedBox(jnp.asarray(center), jnp.asarray(rotation), jnp.asarray(extent))
+    """An `OrientedBox` from array-likes. **Raises:** `ValueError` for a centre or extent
+    that is not finite, a negative extent, or a `rotation` that is not one (eagerly for
+    concrete values, when the program runs for traced ones)."""
+    center, rotation, extent = jnp.asarray(center), jnp.asarray(rotation), jnp.asarray(extent)
+    if rotation.shape == (3, 3):
+        rotation = check_rotation(rotation, jnp.result_type(rotation, jnp.float32),
+                                  what="box rotation").astype(rotation.dtype)
+    extent = check_true(jnp.all(jnp.isfinite(center)) & jnp.all(jnp.isfinite(extent))
+                        & jnp.all(extent >= 0),
+                        "box centre and extents must be finite, extents >= 0", extent)
+    return OrientedBox(center, rotation, extent)
 
 
 def box_corners(box: OrientedBox) -> Float[Array, "*batch 8 3"]:

@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_intrinsics, check_pose, check_positive
+
 __all__ = [
     "Cloud",
     "compact",
@@ -147,13 +149,16 @@ def from_depth(
     - `max_depth`: optional truncation, metres.
 
     **Returns:** an organised `Cloud` with `image_shape = (H, W)`.
+
+    **Raises:** `ValueError` (also under `jit`) for `K` not finite with ``fx, fy > 0`` or a
+    `depth_scale` not finite and > 0.
     """
     depth = jnp.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
     dtype = depth.dtype if jnp.issubdtype(depth.dtype, jnp.floating) else jnp.float32
-    z = depth.astype(dtype) / jnp.asarray(depth_scale, dtype)
-    K = jnp.asarray(K, dtype)
+    z = depth.astype(dtype) / check_positive(jnp.asarray(depth_scale, dtype), "depth_scale")
+    K = check_intrinsics(K, dtype)
     h, w = depth.shape
     v, u = jnp.meshgrid(jnp.arange(h, dtype=dtype), jnp.arange(w, dtype=dtype), indexing="ij")
     ok = jnp.isfinite(z) & (z > 0)
@@ -178,8 +183,9 @@ def select(cloud: Cloud, keep: Bool[ArrayLike, " N"]) -> Cloud:
 
 
 def transform(cloud: Cloud, T: Float[ArrayLike, "4 4"]) -> Cloud:
-    """Points moved by the homogeneous matrix `T` (`p' = R p + t`); invalid slots stay zero."""
-    T = jnp.asarray(T, cloud.points.dtype)
+    """Points moved by the homogeneous matrix `T` (`p' = R p + t`); invalid slots stay zero.
+    **Raises:** `ValueError` (also under `jit`) unless `T` is a finite rigid transform."""
+    T = check_pose(T, cloud.points.dtype, what="transform T")
     moved = cloud.points @ T[:3, :3].T + T[:3, 3][None, :]
     return eqx.tree_at(lambda c: c.points, cloud, jnp.where(cloud.valid[:, None], moved, 0))
 

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Int
 
+from checks import check_positive
 from pose._components import connected_components
 from pose.cloud import Cloud
 from pose.neighbours import Neighbours, default_table_size, radius_neighbours
@@ -203,7 +204,8 @@ def euclidean_clusters(
     return _euclidean_clusters(
         cloud.points,
         cloud.valid,
-        jnp.asarray(tolerance, cloud.points.dtype),
+        check_positive(jnp.asarray(tolerance, cloud.points.dtype),
+                       "euclidean_clusters: tolerance"),
         jnp.asarray(min_size, jnp.int32),
         jnp.asarray(max_size, jnp.int32),
         int(max_clusters),

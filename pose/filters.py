@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from checks import check_true
 from pose.cloud import Cloud, select
 
 __all__ = ["distance_filter", "hue_filter", "pass_through", "rgb_to_hsv"]
@@ -20,9 +21,12 @@ def pass_through(
     Thesis eq. 5.16 is `pass_through(cloud, "z", -inf, z_limit)` (strictly, points with
     `z >= z_limit` go; the boundary has measure zero).
     """
-    a = _AXES[axis] if isinstance(axis, str) else int(axis)
+    a = _AXES.get(axis, -1) if isinstance(axis, str) else int(axis)
     if a not in (0, 1, 2):
         raise ValueError(f"axis must be x, y, z or 0, 1, 2; got {axis!r}")
+    low = check_true(jnp.asarray(low) <= jnp.asarray(high),
+                     f"pass_through: low must be <= high (and not NaN), got {low} and {high}",
+                     jnp.asarray(low))
     c = cloud.points[:, a]
     inside = (c >= low) & (c <= high)
     return select(cloud, ~inside if negative else inside)
@@ -37,6 +41,10 @@ def distance_filter(
 ) -> Cloud:
     """Keep the points whose Euclidean distance to `origin` lies in `[min, max]` (the sensor
     range filter of System 2; `origin` is the camera centre in the cloud's frame)."""
+    max_distance = check_true(
+        (jnp.asarray(min_distance) >= 0) & (jnp.asarray(min_distance) <= jnp.asarray(max_distance)),
+        f"distance_filter: need 0 <= min_distance <= max_distance, got {min_distance} and "
+        f"{max_distance}", jnp.asarray(max_distance))
     o = jnp.asarray(origin, cloud.points.dtype)
     p = cloud.points  # column by column: XLA's CPU code is slow on rows of (N, 3)
     d2 = (p[:, 0] - o[0]) ** 2 + (p[:, 1] - o[1]) ** 2 + (p[:, 2] - o[2]) ** 2
@@ -83,6 +91,10 @@ def hue_filter(
     A range with `low > high` wraps through 0 (e.g. `(340, 20)` for red). Optional saturation
     and value floors drop grey and dark points, whose hue is meaningless.
     """
+    low = check_true((jnp.asarray(low) >= 0) & (jnp.asarray(low) <= 360)
+                     & (jnp.asarray(high) >= 0) & (jnp.asarray(high) <= 360),
+                     f"hue_filter: low and high are hues in [0, 360] degrees, got {low} and "
+                     f"{high}", jnp.asarray(low))
     hsv = rgb_to_hsv(cloud.colors)
     h = hsv[..., 0]
     inside = jnp.where(low <= high, (h >= low) & (h <= high), (h >= low) | (h <= high))

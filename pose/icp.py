@@ -26,6 +26,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_pose, check_positive
 from optional_extras import require
 from pose.neighbours import build_grid, default_table_size, nearest_in_grid
 
@@ -203,7 +204,9 @@ def icp(
         if target_normals is None
         else jnp.asarray(target_normals, source.dtype)
     )
-    T0 = jnp.eye(4, dtype=source.dtype) if init is None else jnp.asarray(init, source.dtype)
+    T0 = (jnp.eye(4, dtype=source.dtype) if init is None
+          else check_pose(init, source.dtype, what="icp init"))
+    max_distance = check_positive(max_distance, "icp: max_distance")
     return _icp(
         source,
         sv,

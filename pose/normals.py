@@ -4,7 +4,8 @@ For a point with neighbours `q_1..q_k` (itself included), `C = (1/k) sum (q_j - 
 (thesis eq. 5.18, PCL's `computeMeanAndCovarianceMatrix`); the normal is the eigenvector of
 the smallest eigenvalue `l0`, turned towards the `viewpoint` (PCL's
 `flipNormalTowardsViewpoint`), and the curvature is `l0 / (l0 + l1 + l2)` (PCL's surface
-variation). Points with fewer than 3 neighbours get no normal (`valid = False`, normal and
+variation). Points with fewer than 3 neighbours, or neighbours that do not span a plane
+(identical or collinear), get no normal (`valid = False`, normal and
 curvature 0: a masked result rather than PCL's NaN).
 
 Three ways to get the neighbourhoods:
@@ -83,7 +84,11 @@ def _from_moments(s, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz, points, ok, viewp
     curvature = jnp.where(total > 0, lam[..., 0] / jnp.where(total > 0, total, 1), 0)
     to_view = jnp.asarray(viewpoint, dtype)[None, :] - points
     n = jnp.where(jnp.sum(n * to_view, axis=-1, keepdims=True) < 0, -n, n)
-    ok = ok & (s >= 3)
+    # a normal needs neighbours that span a plane: identical or collinear ones leave the two
+    # largest eigenvalues not both above rounding, and no normal is defined
+    spread = lam[..., 1] > 64 * jnp.finfo(dtype).eps * jnp.maximum(lam[..., 2],
+                                                                    jnp.finfo(dtype).tiny)
+    ok = ok & (s >= 3) & spread
     return jnp.where(ok[:, None], n, 0), jnp.where(ok, curvature, 0), ok
 
 

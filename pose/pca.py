@@ -18,7 +18,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from checks import is_concrete
 
 __all__ = ["PCAFrame", "orient_towards", "pca", "pca_per_label"]
 
@@ -77,12 +80,23 @@ def pca(
     **Arguments:**
 
     - `points`: `float[N, 3]`.
-    - `weights`: `bool[N]` mask or `float[N]` non-negative weights.
+    - `weights`: `bool[N]` mask or `float[N]` non-negative weights (a negative or NaN one
+        is a `ValueError`, also under `jit`); rows of zero weight are ignored, even non-finite.
 
     **Returns:** a `PCAFrame` (see the module docstring for masked results).
     """
     points = jnp.asarray(points)
-    w = jnp.asarray(weights).astype(points.dtype)
+    weights = jnp.asarray(weights)
+    if weights.dtype != jnp.bool_:
+        if is_concrete(weights):
+            if not np.all(np.asarray(weights) >= 0):  # NaN fails too
+                raise ValueError("pca: weights must be >= 0 (and not NaN)")
+        else:
+            weights = eqx.error_if(weights, ~jnp.all(weights >= 0),
+                                   "pca: weights must be >= 0 (and not NaN)")
+    w = weights.astype(points.dtype)
+    # a row of zero weight does not count, whatever it holds (NaN, inf: a masked slot)
+    points = jnp.where(w[:, None] > 0, points, 0)
     total = jnp.sum(w)
     mean = jnp.where(total > 0, jnp.sum(w[:, None] * points, 0) / jnp.where(total > 0, total, 1), 0)
     d = (points - mean[None, :]) * jnp.sqrt(w)[:, None]

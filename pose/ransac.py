@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from checks import check_positive
 from pose._linalg import eigh3
 from pose.cloud import Cloud
 
@@ -206,7 +207,7 @@ def ransac_plane(
         key,
         cloud.points,
         cloud.valid,
-        jnp.asarray(threshold, cloud.points.dtype),
+        check_positive(jnp.asarray(threshold, cloud.points.dtype), "ransac_plane: threshold"),
         probability,
         int(max_iterations),
         int(batch),

@@ -25,10 +25,14 @@ from __future__ import annotations
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
+
+from checks import is_concrete
 
 __all__ = [
     "chordal_l2_mean",
@@ -130,12 +134,23 @@ def quaternion_to_matrix(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3 3"]:
 
 def matrix_to_quaternion(R: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 4"]:
     """Unit quaternion (`w >= 0`) of a rotation matrix, accurate for every rotation (Shepperd).
+    **Raises:** `ValueError` (also under `jit`) for a non-finite matrix or one with ``det <= 0``
+    (a reflection is not a rotation and has no quaternion).
 
     Of the four candidates `4 w^2 = 1 + tr R`, `4 x^2 = 1 + 2 R_00 - tr R`, ... the largest is
     taken from the diagonal and the other three from sums and differences of the off-diagonal
     entries, so no division is by a small number (eq. 5.27 divides by `q_w`).
     """
     R = jnp.asarray(R)
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"matrix_to_quaternion needs (..., 3, 3) matrices, got {R.shape}")
+    bad = ~jnp.all(jnp.isfinite(R)) | jnp.any(jnp.linalg.det(R) <= 0)
+    message = "matrix_to_quaternion: a matrix is not finite or not a rotation (det <= 0)"
+    if is_concrete(R):
+        if bool(bad):
+            raise ValueError(message)
+    else:
+        R = eqx.error_if(R, bad, message)
     r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = r00 + r11 + r22
     cand = jnp.stack([1 + tr, 1 + 2 * r00 - tr, 1 + 2 * r11 - tr, 1 + 2 * r22 - tr], -1)
@@ -163,7 +178,13 @@ def _weights(q, weights):
     q = jnp.where(finite[:, None], q, 0)
     norm = _safe_norm(q)
     w = jnp.ones(q.shape[:1], q.dtype) if weights is None else jnp.asarray(weights, q.dtype)
-    w = jnp.where(finite & (norm > 0) & jnp.isfinite(w), jnp.maximum(w, 0), 0)
+    message = "rotation averaging: weights must be finite and >= 0"
+    if is_concrete(w):
+        if not np.all(np.asarray(w) >= 0) or not np.all(np.isfinite(np.asarray(w))):
+            raise ValueError(message)
+    else:
+        w = eqx.error_if(w, ~jnp.all(jnp.isfinite(w) & (w >= 0)), message)
+    w = jnp.where(finite & (norm > 0), w, 0)
     return q / jnp.where(norm > 0, norm, 1)[:, None], w
 
 

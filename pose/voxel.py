@@ -30,6 +30,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from checks import clear_errors
 from pose.cloud import Cloud
 
 __all__ = ["Voxelised", "voxel_downsample", "voxel_keys"]
@@ -298,6 +299,7 @@ def voxel_downsample(
         raise ValueError(f"capacity must be >= 1, got {capacity}")
     if min_points < 1:
         raise ValueError(f"min_points must be >= 1, got {min_points}")
-    if not isinstance(leaf, jax.core.Tracer) and np.any(np.asarray(leaf) <= 0):
+    if not isinstance(leaf, jax.core.Tracer) and not np.all(np.asarray(leaf) > 0):  # NaN too
         raise ValueError(f"leaf must be positive, got {leaf}")
-    return _voxel_downsample(cloud, jnp.asarray(leaf), capacity, grid, int(min_points))
+    return clear_errors(_voxel_downsample)(cloud, jnp.asarray(leaf), capacity, grid,
+                                           int(min_points))
