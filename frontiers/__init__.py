@@ -9,6 +9,8 @@
 - running detectors side by side over a replay: `frontiers.evaluation`.
 """
 
+# the submodules the docstring names, reachable as attributes after `import frontiers`
+from frontiers import carmen, evaluation, replay, scans  # noqa: E402, F401, I001
 from frontiers.definition import FrontierSpec, neighbour_offsets
 from frontiers.detectors import (
     DETECTORS,

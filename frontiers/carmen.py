@@ -74,13 +74,17 @@ def _parse_flaser(tokens: list[str], where: str) -> tuple[np.ndarray, np.ndarray
         raise ValueError(f"{where}: FLASER needs a beam count, got {tokens[1:2]}") from None
     if n < 1:
         raise ValueError(f"{where}: FLASER beam count must be >= 1, got {n}")
-    if len(tokens) < 2 + n + 7:
+    # FLASER n r_1 .. r_n x y theta odom_x odom_y odom_theta ipc_timestamp ipc_hostname
+    # logger_timestamp: a line cut short (the last of a truncated log, say) lacks the tail, and
+    # its cut timestamp would otherwise read as a number
+    if len(tokens) != 2 + n + 9:
         raise ValueError(
-            f"{where}: FLASER with {n} beams needs {n} ranges, 6 pose values and a timestamp "
-            f"({2 + n + 7} fields), got {len(tokens)} fields"
+            f"{where}: FLASER with {n} beams needs {n} ranges, 6 pose values, a timestamp, a "
+            f"host name and a logger timestamp ({2 + n + 9} fields), got {len(tokens)} fields"
         )
     try:
         values = np.array(tokens[2 : 2 + n + 7], dtype=np.float64)
+        float(tokens[2 + n + 8])
     except ValueError as error:
         raise ValueError(f"{where}: non-numeric FLASER field ({error})") from None
     if not np.isfinite(values[n:]).all():

@@ -143,9 +143,12 @@ def load_map_image(
         raise ValueError(
             f"need 0 <= free_thresh <= occupied_thresh <= 1, got {free_thresh}, {occupied_thresh}"
         )
-    with Image.open(path) as image:
-        has_alpha = image.mode in ("LA", "RGBA", "PA")
-        pixels = np.asarray(image.convert("RGBA" if has_alpha else "L"))
+    try:
+        with Image.open(path) as image:
+            has_alpha = image.mode in ("LA", "RGBA", "PA")
+            pixels = np.asarray(image.convert("RGBA" if has_alpha else "L"))
+    except (OSError, ValueError, SyntaxError) as err:  # PIL's errors for bad headers, data
+        raise ValueError(f"{path}: unreadable map image ({type(err).__name__}: {err})") from err
     if mode == "raw":
         value = pixels[..., 0] if pixels.ndim == 3 else pixels
         cells = np.full(value.shape, UNKNOWN, np.int8)
@@ -171,20 +174,40 @@ def load_map_yaml(path: str | Path) -> OccupancyGrid:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"map yaml not found: {path}")
-    meta = yaml.safe_load(path.read_text())
+    try:
+        meta = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not a YAML file ({err})") from err
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: a map yaml must be a mapping with image and resolution, got "
+                         f"{type(meta).__name__}")
     missing = {"image", "resolution"} - set(meta)
     if missing:
         raise ValueError(f"{path}: map yaml lacks {sorted(missing)}")
-    origin = meta.get("origin", [0.0, 0.0, 0.0])
-    if len(origin) > 2 and float(origin[2]) != 0.0:
+    try:
+        origin = [float(v) for v in meta.get("origin", [0.0, 0.0, 0.0])]
+        resolution = float(meta["resolution"])
+        occupied = float(meta.get("occupied_thresh", 0.65))
+        free = float(meta.get("free_thresh", 0.196))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: origin, resolution and thresholds must be numbers ({err})"
+                         ) from err
+    if len(origin) not in (2, 3) or not np.all(np.isfinite(origin)):
+        raise ValueError(f"{path}: origin must be 2 or 3 finite numbers, got {origin}")
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"{path}: resolution must be a positive number, got {resolution}")
+    if not 0 <= free <= occupied <= 1:
+        raise ValueError(f"{path}: need 0 <= free_thresh <= occupied_thresh <= 1, got {free} "
+                         f"and {occupied}")
+    if len(origin) > 2 and origin[2] != 0.0:
         raise ValueError(f"{path}: rotated map origins (yaw {origin[2]}) are not supported")
     return load_map_image(
-        path.parent / meta["image"],
-        resolution=float(meta["resolution"]),
-        origin=[float(v) for v in origin[:2]],
+        path.parent / str(meta["image"]),
+        resolution=resolution,
+        origin=origin[:2],
         negate=bool(meta.get("negate", 0)),
-        occupied_thresh=float(meta.get("occupied_thresh", 0.65)),
-        free_thresh=float(meta.get("free_thresh", 0.196)),
+        occupied_thresh=occupied,
+        free_thresh=free,
         mode=str(meta.get("mode", "trinary")),
     )
 

@@ -52,7 +52,7 @@ from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Int8, Int32
 
 from frontiers.definition import FrontierSpec, neighbour_offsets, valid_neighbourhoods
-from frontiers.grid import FREE, UNKNOWN
+from frontiers.grid import FREE, OCCUPIED, UNKNOWN
 
 __all__ = [
     "FrontierGroups",
@@ -115,6 +115,18 @@ def _check_grid(cells, what: str = "occupancy cells") -> tuple[int, ...]:
     shape = tuple(np.shape(cells))
     if len(shape) not in (2, 3) or 0 in shape:
         raise ValueError(f"{what} must be a non-empty 2D or 3D array, got shape {shape}")
+    if not isinstance(cells, jax.core.Tracer):
+        # concrete cells hold only the three states (inside a caller's jit they are not
+        # checked: see the module notes); raw map_server pixels are the usual mistake
+        a = np.asarray(cells)
+        bad = (a != FREE) & (a != OCCUPIED) & (a != UNKNOWN)
+        if bad.any():
+            values = np.unique(a[bad])[:8].tolist()
+            raise ValueError(
+                f"{what} hold values other than FREE=0, OCCUPIED=100, UNKNOWN=-1: {values} "
+                f"({int(bad.sum())} cells); map them first (a ROS map_server image: "
+                f"`frontiers.load_map_image` / `load_map_yaml`)"
+            )
     return shape
 
 
