@@ -32,6 +32,7 @@ __all__ = [
     "check_pose",
     "check_positive",
     "check_rotation",
+    "check_options",
     "check_true",
     "clear_errors",
     "is_concrete",
@@ -179,6 +180,19 @@ def check_true(ok, message: str, x=None):
         return x
     target = jnp.asarray(0) if x is None else x
     return eqx.error_if(target, ~jnp.all(ok), message)
+
+
+def check_options(owner: str, **rules) -> None:
+    """Eager checks of a spec's concrete numbers, for an `equinox.Module.__check_init__`:
+    each keyword is ``name=(value, ok)`` with `ok` a function of the value; traced values (a
+    spec built inside `jit`, or learned) are skipped. **Raises:** `ValueError` naming the
+    first field that breaks its rule."""
+    for name, (value, ok, rule) in rules.items():
+        if not is_concrete(value):
+            continue
+        v = np.asarray(value, np.float64)
+        if not bool(np.all(ok(v))):
+            raise ValueError(f"{owner}.{name} must be {rule}, got {value}")
 
 
 _EQX = re.compile(r"EquinoxRuntimeError: (.+?)(?:\n|$)")

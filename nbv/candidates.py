@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_options
 from nbv import status
 from nbv.grid import GroundGrid, bilinear, cell_centres, inside_grid, nearest
 from optional_extras import require
@@ -71,6 +72,19 @@ class CandidateSpec(eqx.Module):
     base_radius: float | Array = 0.4
     unknown_is_obstacle: bool = eqx.field(static=True, default=False)
     join_cells: int = eqx.field(static=True, default=0)
+
+    def __check_init__(self):
+        if self.num_segments < 3 or self.ray_samples < 2 or self.join_cells < 0:
+            raise ValueError(f"CandidateSpec needs num_segments >= 3, ray_samples >= 2 and "
+                             f"join_cells >= 0, got {self.num_segments}, {self.ray_samples} and "
+                             f"{self.join_cells}")
+        positive = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        check_options("CandidateSpec", max_radius=(self.max_radius, *positive),
+                      standoff=(self.standoff, *positive),
+                      base_radius=(self.base_radius, *positive),
+                      known_threshold=(self.known_threshold, lambda v: (v >= 0) & (v <= 1),
+                                       "in [0, 1]"),
+                      level=(self.level, np.isfinite, "finite"))
 
 
 class Candidates(eqx.Module):

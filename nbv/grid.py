@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
+
+from checks import check_options
 
 __all__ = ["GroundGrid", "bilinear", "cell_centres", "inside_grid", "nearest"]
 
@@ -33,13 +36,24 @@ class GroundGrid(eqx.Module):
     shape: tuple[int, int] = eqx.field(static=True)
 
     def __init__(self, origin: ArrayLike, resolution: ArrayLike, shape: tuple[int, int]):
+        if len(tuple(shape)) != 2 or min(int(s) for s in shape) < 1:
+            raise ValueError(f"GroundGrid.shape must be two sizes >= 1, got {shape}")
+        if np.shape(origin) != (2,):
+            raise ValueError(f"GroundGrid.origin must be (x, y), got shape {np.shape(origin)}")
         self.origin = jnp.asarray(origin, float)
         self.resolution = jnp.asarray(resolution, float)
         self.shape = (int(shape[0]), int(shape[1]))
+        check_options("GroundGrid", resolution=(self.resolution, lambda v: np.isfinite(v) & (v > 0),
+                                                "finite and > 0"),
+                      origin=(self.origin, np.isfinite, "finite"))
 
     @classmethod
     def around(cls, centre: ArrayLike, half_size: float, resolution: float) -> GroundGrid:
         """A square grid of side ``2 * half_size`` centred on ``centre`` (x, y)."""
+        if not (np.isfinite(resolution) and resolution > 0 and np.isfinite(half_size)
+                and half_size > 0):
+            raise ValueError(f"GroundGrid.around needs half_size and resolution finite and > 0, "
+                             f"got {half_size} and {resolution}")
         n = int(round(2 * half_size / resolution))
         centre = jnp.asarray(centre, float)
         return cls(centre - n * resolution / 2, resolution, (n, n))

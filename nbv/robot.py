@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
+
+from checks import check_options, is_concrete
 
 __all__ = [
     "RobotSpec",
@@ -54,6 +57,25 @@ class RobotSpec(eqx.Module):
     near: float | Array = 0.2
     far: float | Array = 3.5
     image_size: tuple[int, int] = eqx.field(static=True, default=(72, 96))
+
+    def __check_init__(self):
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ValueError(f"RobotSpec.image_size must be (height, width) >= 1, got "
+                             f"{self.image_size}")
+        positive = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        check_options(
+            "RobotSpec", fx=(self.fx, *positive), fy=(self.fy, *positive),
+            base_radius=(self.base_radius, *positive), reach_max=(self.reach_max, *positive),
+            camera_height=(self.camera_height, *positive), near=(self.near, *positive),
+            reach_min=(self.reach_min, lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0"),
+        )
+        check_options("RobotSpec", reach=(np.subtract(self.reach_max, self.reach_min)
+                                          if is_concrete(self.reach_max)
+                                          and is_concrete(self.reach_min) else self.reach_max,
+                                          lambda v: v > 0, "reach_max > reach_min"),
+                      far=(np.subtract(self.far, self.near) if is_concrete(self.far)
+                           and is_concrete(self.near) else self.far,
+                           lambda v: v > 0, "far > near"))
 
 
 def planar_rotation(yaw: Float[Array, ""]) -> Float[Array, "2 2"]:

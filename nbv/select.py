@@ -85,15 +85,23 @@ def select_nbv(util: Utility, candidates: Candidates, current: Float[Array, "3"]
 
     The status is that of the candidates (`EMPTY_MAP`, `NO_CANDIDATE`) when there is no valid
     candidate, `ALL_FAILED` when a view is chosen but every valid candidate lies next to a failed
-    pick (the best of them is still returned), else `OK`.
+    pick (the best of them is still returned), else `OK`. A valid candidate whose utility is
+    NaN or infinite (NaN weights, say) is never chosen, and the status is then
+    `NON_FINITE_UTILITY` whatever else is chosen (the best finite one, or none); a `current`
+    pose that is not finite chooses none, with that status.
     """
-    valid = util.valid & candidates.valid
+    # a NaN or infinite current pose makes every utility meaningless (the travel and the
+    # failure factors read it), however finite the numbers look
+    finite = jnp.isfinite(util.total) & jnp.all(jnp.isfinite(current))
+    bad = jnp.any(util.valid & candidates.valid & ~finite)
+    valid = util.valid & candidates.valid & finite
     any_valid = jnp.any(valid)
     masked = jnp.where(valid, util.total, -jnp.inf)
     index = jnp.argmax(masked)
     code = _no_nbv_status(candidates, any_valid)
     all_failed = jnp.all(jnp.where(valid, util.raw[:, _FAILURE] < 1e-2, True))
     code = jnp.where((code == status.OK) & all_failed, status.ALL_FAILED, code)
+    code = jnp.where(bad, status.NON_FINITE_UTILITY, code).astype(jnp.int32)
     return _selection(index, candidates, current, util.total[index], any_valid, code)
 
 

@@ -14,6 +14,7 @@ __all__ = [
     "ALL_FAILED",
     "EMPTY_MAP",
     "NO_CANDIDATE",
+    "NON_FINITE_UTILITY",
     "NO_REACHABLE_BRICK",
     "OK",
     "REASONS",
@@ -26,6 +27,7 @@ NO_CANDIDATE = 2  # candidates exist but every base pose is inside an obstacle z
 NO_REACHABLE_BRICK = 3  # no known brick within the arm's reach from the chosen base pose
 ALL_FAILED = 4  # every remaining candidate is next to a view where a pick failed
 ALL_COVERED = 5  # every brick in reach lies under another (and covered ones are not picked)
+NON_FINITE_UTILITY = 6  # a valid candidate's utility is NaN or inf (NaN weights, pose or map)
 
 REASONS = (
     "ok",
@@ -34,6 +36,7 @@ REASONS = (
     "no reachable brick",
     "every candidate next to a failed pick",
     "every brick in reach covered",
+    "a candidate's utility is not finite",
 )
 
 

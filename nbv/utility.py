@@ -40,8 +40,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from checks import check_options
 from nbv.candidates import Candidates
 from nbv.grid import bilinear, inside_grid, nearest
 from nbv.mapview import MapView, surface_normals, surface_points
@@ -108,6 +110,13 @@ class UtilityWeights(eqx.Module):
     pick_order: Float[Array, ""] = eqx.field(default=2.0, converter=jnp.asarray)
     travel: Float[Array, ""] = eqx.field(default=1.0, converter=jnp.asarray)
     failure: Float[Array, ""] = eqx.field(default=1.0, converter=jnp.asarray)
+
+    def __check_init__(self):
+        # weights multiply factor scores in [0, 1] as exponents: a negative one rewards a
+        # bad view, a NaN makes every utility NaN (traced weights, as `nbv.learn` makes them,
+        # are not checked here)
+        rule = (lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+        check_options("UtilityWeights", **{f: (getattr(self, f), *rule) for f in FACTORS})
 
     def as_array(self) -> Float[Array, " 6"]:
         return jnp.stack([jnp.asarray(getattr(self, f), float) for f in FACTORS])
