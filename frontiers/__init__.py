@@ -7,6 +7,14 @@
 - the thesis' six sequential, instrumented detectors: `frontiers.detectors`;
 - scans, log-odds mapping and replays: `frontiers.scans`, `frontiers.carmen`, `frontiers.replay`;
 - running detectors side by side over a replay: `frontiers.evaluation`.
+
+**The input contract** (`tests/frontiers/test_bad_input.py`): grids are integer arrays of
+2 or 3 dims holding only FREE, OCCUPIED and UNKNOWN (checked for concrete grids: raw map_server
+pixels are refused with a hint; inside a caller's `jit` values are not checked); robot cells
+are integer indices inside the grid; options (`FrontierSpec`, capacities) are checked when
+made; map YAML and images, and CARMEN logs, are refused with the file and the reason when they
+cannot be read faithfully (an empty or malformed YAML, bad numbers, a bad or truncated image,
+a FLASER line without its full tail).
 """
 
 # the submodules the docstring names, reachable as attributes after `import frontiers`

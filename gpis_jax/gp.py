@@ -260,8 +260,8 @@ def fit(
     Compiled with `equinox.filter_jit` (one compilation per shape and option set). Raises at
     run time, also under `jit` (an `equinox.EquinoxRuntimeError`; wrap callers in
     `eqx.filter_jit` for a readable message), if the training data are non-finite on used rows
-    or the covariance cannot be factorised even with the largest jitter. Padding rows may hold
-    anything, NaN included.
+    or the covariance cannot be factorised even with the largest jitter, or a noise variance on
+    a used row is negative. Padding rows may hold anything, NaN included.
     """
     x = jnp.asarray(x)
     dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.result_type(float)
@@ -293,6 +293,9 @@ def _fit(kernel, x, y, noise, valid, grad, grad_noise, grad_valid, mean, jitter,
         mask & ~(jnp.isfinite(target) & jnp.isfinite(var))
     )
     x_used = eqx.error_if(x_used, bad, "gpis_jax.gp.fit: non-finite training data on a valid row")
+    # a negative noise variance is not a variance: the jitter escalation would hide it
+    x_used = eqx.error_if(x_used, jnp.any(mask & (var < 0)),
+                          "gpis_jax.gp.fit: noise variances must be >= 0 on valid rows")
 
     k = covariance_matrix(kernel, x_used, with_grad=with_grad)
     matrix = _masked_matrix(k, mask, var)

@@ -30,12 +30,14 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 import optimistix as optx
 from jax import lax
 from jax.scipy.linalg import solve_triangular
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import is_concrete
 from gpis_jax.gp import _default_jitter, _masked_matrix, covariance_matrix, training_targets
 from gpis_jax.kernels import Kernel
 
@@ -85,6 +87,15 @@ def _prepare(x, y, noise, valid, grad, grad_noise, grad_valid):
                 grad_noise = jnp.broadcast_to(grad_noise, (n,))
         if grad_valid is not None:
             grad_valid = jnp.asarray(grad_valid, bool)
+    if is_concrete(y) and is_concrete(valid) and is_concrete(noise) and is_concrete(x):
+        # as `fit` refuses them: an NLML of NaN data is NaN, and BFGS stops "not converged"
+        used = np.asarray(valid)
+        if not (np.all(np.isfinite(np.asarray(y)[used]))
+                and np.all(np.isfinite(np.asarray(x)[used]))):
+            raise ValueError("fit_hyperparameters: non-finite training data on a valid row")
+        if np.any(np.asarray(noise)[used] < 0) or not np.all(np.isfinite(np.asarray(noise)[used])):
+            raise ValueError("fit_hyperparameters: noise variances must be finite and >= 0 on "
+                             "valid rows")
     return x, y, noise, valid, grad, grad_noise, grad_valid
 
 

@@ -36,7 +36,10 @@ import math
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
+
+from checks import check_options
 
 __all__ = [
     "Constant",
@@ -185,6 +188,13 @@ class Stationary(Kernel):
     def __init__(self, scale: ArrayLike = 1.0, variance: ArrayLike = 1.0):
         self.scale = _as_param(scale)
         self.variance = _as_param(variance)
+
+    def __check_init__(self):
+        # a negative scale or variance is no covariance, and `fit`'s jitter escalation would
+        # hide it (traced parameters, as hyperparameter fitting makes them, are not checked)
+        rule = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        check_options(type(self).__name__, scale=(self.scale, *rule),
+                      variance=(self.variance, *rule))
 
     @abc.abstractmethod
     def profile(self, r: Float[Array, ""]) -> tuple[Array, Array, Array]:

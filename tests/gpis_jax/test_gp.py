@@ -184,8 +184,12 @@ def test_jitter_escalation_factorises_a_singular_matrix():
 
 def test_unfactorisable_matrix_raises_instead_of_nan():
     x = np.random.default_rng(7).uniform(-1, 1, (5, 2))
+    with pytest.raises(ValueError, match="variance must be finite and > 0"):
+        Matern32(0.5, -1.0)  # refused when made
+    # made anyway (a traced parameter escapes that check): fit still refuses it
+    negative = eqx.tree_at(lambda k: k.variance, Matern32(0.5), jnp.asarray(-1.0))
     with pytest.raises(eqx.EquinoxRuntimeError, match="Cholesky failed"):
-        fit(Matern32(0.5, -1.0), x, np.zeros(5), 0.0, max_tries=2)  # negative definite
+        fit(negative, x, np.zeros(5), 0.0, max_tries=2)  # negative definite
 
 
 def test_non_finite_data_on_a_valid_row_raises():
