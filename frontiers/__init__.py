@@ -8,7 +8,7 @@
 - scans, log-odds mapping and replays: `frontiers.scans`, `frontiers.carmen`, `frontiers.replay`;
 - running detectors side by side over a replay: `frontiers.evaluation`.
 
-**The input contract** (`tests/frontiers/test_bad_input.py`): grids are integer arrays of
+**The input contract** (`tests/frontiers/test_frontiers_bad_input.py`): grids are integer arrays of
 2 or 3 dims holding only FREE, OCCUPIED and UNKNOWN (checked for concrete grids: raw map_server
 pixels are refused with a hint; inside a caller's `jit` values are not checked); robot cells
 are integer indices inside the grid; options (`FrontierSpec`, capacities) are checked when

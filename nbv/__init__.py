@@ -34,7 +34,7 @@
   thesis' AR tags modelled as that sensor behaves) give `BrickDetections` from one frame; the
   belief over bricks across views is `Tracks` (`update_tracks`, `remove_track`, `TrackSpec`).
 
-**The input contract** (`tests/nbv/test_bad_input.py`): specs (`GroundGrid`, `RobotSpec`,
+**The input contract** (`tests/nbv/test_nbv_bad_input.py`): specs (`GroundGrid`, `RobotSpec`,
 `CandidateSpec`, `UtilityWeights`) refuse impossible concrete numbers by name when they are
 made (traced ones, as learning makes them, are not checked); `select_nbv` never chooses a
 candidate whose utility is NaN or infinite, nor from a non-finite pose, and says so

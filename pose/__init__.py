@@ -15,7 +15,8 @@
 - System 1 (`detect_surfaces`, `system1`, `average_poses`), System 2 (`system2`,
   `system2_fused`); ICP (`icp`, `icp_open3d`); metrics (`pose.metrics`).
 
-**The input contract** (`tests/pose/test_bad_input.py`): a `ValueError` naming the rule, eagerly
+**The input contract** (`tests/pose/test_pose_bad_input.py`): a `ValueError` naming the rule,
+eagerly
 for concrete values and, through `equinox.error_if`, when a caller's `jit` runs, for poses
 that are not finite and rigid (`transform`, `icp`'s start), intrinsics without positive focal
 lengths and depth scales that are not positive (`from_depth`), mirrors and non-finite matrices

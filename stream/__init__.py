@@ -17,7 +17,7 @@
 
 Codecs use kornia-rs (the `vision` extra); the PCD loader reads with `pose.read_pcd`.
 
-**The input contract** (`tests/stream/test_bad_input.py` holds a case for each rule):
+**The input contract** (`tests/stream/test_stream_bad_input.py` holds a case for each rule):
 
 - *Validated, with a `ValueError` naming the argument and the rule* (`CodecError` and
   `MessageError` are `ValueError`s): camera calibration (`RGBDCamera.create`: finite
