@@ -16,16 +16,14 @@
   `system2_fused`); ICP (`icp`, `icp_open3d`); metrics (`pose.metrics`).
 
 **The input contract** (`tests/pose/test_pose_bad_input.py`): a `ValueError` naming the rule,
-eagerly
-for concrete values and, through `equinox.error_if`, when a caller's `jit` runs, for poses
+eagerly for concrete values and, through `equinox.error_if`, when a caller's `jit` runs, for poses
 that are not finite and rigid (`transform`, `icp`'s start), intrinsics without positive focal
 lengths and depth scales that are not positive (`from_depth`), mirrors and non-finite matrices
-(`matrix_to_quaternion`), negative or NaN weights (`pca`, rotation means), non-positive
-thresholds, tolerances and leaves (RANSAC, clusters, voxels), boxes with negative extents or a
-non-rotation, inverted or out-of-range filter bounds; PCD files that cannot be read
-faithfully (`read_pcd`: the file and the reason). Masked, never NaN: non-finite points
-(`make_cloud`), zero-weight rows (`pca`), neighbourhoods that span no plane (normals), point
-sets with no plane (RANSAC's `success` false).
+(`matrix_to_quaternion`), negative or NaN weights (`pca`, rotation means), non-positive thresholds,
+tolerances and leaves (RANSAC, clusters, voxels), boxes with negative extents or a non-rotation,
+inverted or out-of-range filter bounds; PCD files that cannot be read faithfully (`read_pcd`: the
+file and the reason). Masked, never NaN: non-finite points (`make_cloud`), zero-weight rows (`pca`),
+neighbourhoods that span no plane (normals), point sets with no plane (RANSAC's `success` false).
 """
 
 from pose.boxes import OrientedBox, box_corners, box_from_pca, box_iou, box_volume, make_box

@@ -13,9 +13,11 @@ never recompiles.
 
 **Health** (`ok`): a scene is unhealthy when `qpos` or `qvel` is not finite, a speed exceeds
 `MAX_SPEED` (50 m/s: a pile dropped from 2 m reaches about 6 m/s), or a present object's centre
-falls below `MIN_Z` (-1 m: through the ground). An unhealthy scene stops, keeps its last healthy
-state (finite, or the model's `qpos0` if its input was not finite) and reports `ok = False`:
-callers must discard it by that mask, nothing is dropped silently.
+falls below `MIN_Z` (-1 m: through the ground) or rises above `MAX_Z` (10 m: thrown by a
+blown-up contact); `settle` checks the start too (a brick placed below the ground is not
+settled into a plausible pile by the contact solver's kick). An unhealthy scene stops, keeps
+its last healthy state (finite, or the model's `qpos0` if its input was not finite) and
+reports `ok = False`: callers must discard it by that mask, nothing is dropped silently.
 
 **Settled**: every `check_every` steps, the largest displacement of a present free object over
 the window, divided by the window's duration, is below `lin_tol` (m/s), and the largest rotation
@@ -41,6 +43,7 @@ from scenes.model import SceneModel, object_masks
 
 __all__ = [
     "MAX_SPEED",
+    "MAX_Z",
     "MIN_Z",
     "SettleResult",
     "SimState",
@@ -54,6 +57,8 @@ __all__ = [
 
 MAX_SPEED = 50.0
 MIN_Z = -1.0
+# no brick of a pile scene is this high: one that is has been thrown by a blown-up contact
+MAX_Z = 10.0
 
 
 class SimState(eqx.Module):
@@ -165,8 +170,8 @@ def _healthy(model: SceneModel, qpos, qvel, removed) -> Bool[Array, ""]:
     finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
     slow = jnp.all(jnp.abs(qvel) < MAX_SPEED)
     z = object_positions(model, qpos)[:, 2]
-    above = jnp.all((z > MIN_Z) | removed | ~np.asarray(model.free))
-    return finite & slow & above
+    inside = jnp.all(((z > MIN_Z) & (z < MAX_Z)) | removed | ~np.asarray(model.free))
+    return finite & slow & inside
 
 
 def _data(model: SceneModel, qpos, qvel) -> mjx.Data:
@@ -229,6 +234,10 @@ def settle(
     """
     state = _sanitise(model, state)
     qpos, qvel = _pin(model, state.qpos, state.qvel, state.removed)
+    # a start that is already unhealthy (a brick below the ground, say) settles to nothing: it
+    # is not ok, rather than ok after the contact solver has thrown it clear
+    state = eqx.tree_at(lambda s_: s_.ok, state,
+                        state.ok & _healthy(model, qpos, qvel, state.removed))
     window = check_every * model.settings.timestep
     present = ~state.removed & np.asarray(model.free)
 

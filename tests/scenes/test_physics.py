@@ -56,6 +56,21 @@ def test_scenes_settle_and_the_nan_scene_is_masked(settled):
     assert (np.asarray(settled.steps)[ok] < 1500).all()
 
 
+def test_a_scene_that_starts_below_the_ground_or_far_above_it_is_not_ok(bridge, settle_batch):
+    """Health is checked at the start too: a brick 2 m below the ground used to be thrown clear
+    by the contact solver and reported ok (at 61.8 m, still moving at 22 m/s)."""
+    q0 = bridge.qpos0()
+    z = int(bridge.qpos_adr[0]) + 2
+    below, high = q0.at[z].set(-2.0), q0.at[z].set(61.8)
+    qpos = jnp.stack([below, high, q0, q0, q0, q0])  # the batch shape of `settled`: no compile
+    out = settle_batch(bridge, jax.vmap(lambda q: init_state(bridge, q))(qpos))
+    ok = np.asarray(out.state.ok)
+    assert ok.tolist() == [False, False, True, True, True, True]
+    assert not np.asarray(out.settled)[:2].any()
+    z_end = np.asarray(jax.vmap(lambda q: object_positions(bridge, q))(out.state.qpos))[..., 2]
+    assert np.all(z_end[2:] < 10.0)
+
+
 def test_settled_bridge_rests_on_its_supports(bridge, settled):
     z = np.asarray(object_positions(bridge, settled.state.qpos[0]))[:, 2]
     np.testing.assert_allclose(z, [0.1, 0.1, 0.3], atol=3e-3)
