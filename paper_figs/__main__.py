@@ -24,13 +24,25 @@ def _commit() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m paper_figs", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m paper_figs", description=__doc__,
+        epilog="experiments: " + ", ".join(sorted(EXPERIMENTS)),
+    )  # fmt: skip
     parser.add_argument("--full", action="store_true", help="thesis-sized settings (slow)")
-    parser.add_argument("--only", nargs="+", metavar="NAME", choices=sorted(EXPERIMENTS))
-    parser.add_argument("--out", type=Path, default=Path("paper_figs_out"))
+    parser.add_argument("--only", nargs="+", metavar="NAME", choices=sorted(EXPERIMENTS),
+                        help="run only these experiments (names below; default: all)")
+    parser.add_argument("--out", type=Path, default=Path("paper_figs_out"),
+                        help="where figures, the cache and REPRODUCTION.md go "
+                             "(default: paper_figs_out)")
     args = parser.parse_args(argv)
     names = args.only or list(EXPERIMENTS)
-    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        probe = args.out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        parser.error(f"--out {args.out} is not a writable folder ({err.strerror or err})")
     results = {}
     for name in (bar := tqdm(names, desc="paper_figs", unit="exp")):
         bar.set_postfix_str(name)
