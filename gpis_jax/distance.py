@@ -40,9 +40,10 @@ _POINT_BLOCK = 4096  # point slots compared with a chunk of queries at a time
 
 class NearestSurface(NamedTuple):
     """`nearest_surface`'s result per query: `distance` `float[Q]` (signed, metres; +inf with
-    no valid point and no ground), `index` `int32[Q]` (the nearest point's slot; -1 none, -2
-    the ground plane), `point` `float[Q, 3]` and `normal` `float[Q, 3]` of that point (the
-    query's foot on the plane and `+z` for the ground; zeros with none)."""
+    no valid point and no ground, or for a query that is not finite), `index` `int32[Q]` (the
+    nearest point's slot; -1 none, -2 the ground plane), `point` `float[Q, 3]` and `normal`
+    `float[Q, 3]` of that point (the query's foot on the plane and `+z` for the ground; zeros
+    with none)."""
 
     distance: Float[Array, " Q"]
     index: Int[Array, " Q"]
@@ -128,4 +129,11 @@ def nearest_surface(
         index = jnp.where(plane, -2, index).astype(jnp.int32)
         p = jnp.where(plane[:, None], foot, p)
         n = jnp.where(plane[:, None], up, n)
+    # a query that is not finite has no nearest point: flagged (index -1, distance +inf),
+    # never a NaN distance passed on
+    ok = jnp.all(jnp.isfinite(x), axis=1)
+    distance = jnp.where(ok, distance, jnp.inf)
+    index = jnp.where(ok, index, -1).astype(jnp.int32)
+    p = jnp.where(ok[:, None], p, 0.0)
+    n = jnp.where(ok[:, None], n, 0.0)
     return NearestSurface(distance, index, p, n)

@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from checks import check_positive
 from gpis_jax import gp
 from gpis_jax.gp import GPPosterior
 from gpis_jax.kernels import Kernel, Matern32, Matern52
@@ -185,7 +186,8 @@ def fit_log(
     points = points.astype(dtype)
     n = points.shape[0]
     posterior = gp.fit(kernel, points, jnp.ones(n, dtype), noise, valid, jitter=jitter)
-    lam = jnp.asarray(log_gpis_lambda(kernel) if lam is None else lam, dtype)
+    lam = check_positive(jnp.asarray(log_gpis_lambda(kernel) if lam is None else lam, dtype),
+                         "fit_log: lam")
     max_distance = jnp.asarray(50 / lam if max_distance is None else max_distance, dtype)
     weights = None
     if normals is not None:

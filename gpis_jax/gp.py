@@ -264,9 +264,11 @@ def fit(
     a used row is negative. Padding rows may hold anything, NaN included.
     """
     x = jnp.asarray(x)
+    if x.ndim != 2:
+        raise ValueError(f"training inputs must have shape (N, d), got {x.shape}")
     dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.result_type(float)
     x = x.astype(dtype)
-    n = x.shape[0] if x.ndim == 2 else -1
+    n = x.shape[0]
     y = jnp.asarray(y, dtype)
     noise = jnp.broadcast_to(jnp.asarray(noise, dtype), y.shape)
     valid = jnp.ones(n, bool) if valid is None else jnp.asarray(valid, bool)

@@ -122,6 +122,10 @@ class Constant(Kernel):
     def __init__(self, value: ArrayLike = 1.0):
         self.value = _as_param(value)
 
+    def __check_init__(self):
+        check_options("Constant", value=(self.value, lambda v: np.isfinite(v) & (v >= 0),
+                                         "finite and >= 0 (a variance)"))
+
     def evaluate(self, x1, x2):
         return self.value.astype(x1.dtype)
 
