@@ -22,7 +22,10 @@ import math
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
+
+from checks import check_intrinsics, check_pose, is_concrete
 
 __all__ = [
     "Camera",
@@ -44,6 +47,17 @@ class Camera(eqx.Module):
     T_world_cam: Float[Array, "4 4"]
     height: int = eqx.field(static=True)
     width: int = eqx.field(static=True)
+
+    def __check_init__(self):
+        if int(self.height) < 1 or int(self.width) < 1:
+            raise ValueError(f"Camera needs height and width >= 1, got {self.height} x "
+                             f"{self.width}")
+        # one camera's concrete calibration (a batch, or traced values, are left to the
+        # functions that read them)
+        if np.shape(self.K) == (3, 3) and is_concrete(self.K):
+            check_intrinsics(self.K, np.float64, what="Camera.K", convert=False)
+        if np.shape(self.T_world_cam) == (4, 4) and is_concrete(self.T_world_cam):
+            check_pose(self.T_world_cam, np.float64, what="Camera.T_world_cam", convert=False)
 
     @property
     def position(self) -> Float[Array, " 3"]:

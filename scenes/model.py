@@ -137,10 +137,19 @@ class HeightField(NamedTuple):
     centre: tuple[float, float] = (0.0, 0.0)
 
 
+def _check_pose(pos, quat, what: str):
+    p, q = np.asarray(pos, np.float64), np.asarray(quat, np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"{what} position must be 3 finite numbers, got {pos}")
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or not np.linalg.norm(q) > 0:
+        raise ValueError(f"{what} quaternion must be 4 finite numbers, not all 0, got {quat}")
+
+
 def brick(cls: int, pos=(0.0, 0.0, 0.1), quat=(1.0, 0.0, 0.0, 0.0), *, free: bool = True):
     """An `ObjectSpec` for a brick of class `cls` (`GREEN`, `BLUE` or `ORANGE`)."""
     if cls not in range(len(CLASS_NAMES)):
         raise ValueError(f"brick class must be one of 0, 1, 2 ({CLASS_NAMES}), got {cls!r}")
+    _check_pose(pos, quat, "a brick's")
     return ObjectSpec(
         "box",
         tuple(float(e) for e in BRICK_EXTENTS[cls]),
@@ -153,7 +162,12 @@ def brick(cls: int, pos=(0.0, 0.0, 0.1), quat=(1.0, 0.0, 0.0, 0.0), *, free: boo
 
 
 def primitive(shape: str, extents, rgba, pos, quat=(1.0, 0.0, 0.0, 0.0), *, free=False, label=-1):
-    """An `ObjectSpec` for a box, sphere or cylinder (static by default)."""
+    """An `ObjectSpec` for a box, sphere or cylinder (static by default). **Raises:**
+    `ValueError` for extents that are not finite and positive, or a pose that is not finite."""
+    e = np.asarray(extents, np.float64)
+    if e.ndim != 1 or not np.all(np.isfinite(e)) or not np.all(e > 0):
+        raise ValueError(f"a primitive's extents must be finite and positive, got {extents}")
+    _check_pose(pos, quat, "a primitive's")
     return ObjectSpec(
         shape,
         tuple(float(e) for e in extents),

@@ -45,8 +45,10 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from checks import check_options, is_concrete
 from scenes.camera import Camera, pixel_rays
 from scenes.render import RGBD
 
@@ -74,6 +76,25 @@ class DepthNoise(eqx.Module):
     grazing_end: float | Float[Array, ""] = math.radians(88.0)
     dropout: float | Float[Array, ""] = 0.0
     outliers: float | Float[Array, ""] = 0.0
+
+    def __check_init__(self):
+        nonneg = (lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+        share = (lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+        check_options("DepthNoise", sigma_0=(self.sigma_0, *nonneg),
+                      sigma_z2=(self.sigma_z2, *nonneg), quantum=(self.quantum, *nonneg),
+                      min_depth=(self.min_depth, *nonneg), dropout=(self.dropout, *share),
+                      outliers=(self.outliers, *share),
+                      grazing_start=(self.grazing_start, lambda v: (v >= 0) & (v <= np.pi / 2),
+                                     "in [0, 90] degrees"),
+                      grazing_end=(self.grazing_end, lambda v: (v >= 0) & (v <= np.pi / 2),
+                                   "in [0, 90] degrees"))
+        if all(is_concrete(v) for v in (self.min_depth, self.max_depth)) and not (
+                float(self.max_depth) > float(self.min_depth)):
+            raise ValueError(f"DepthNoise.max_depth must be > min_depth, got {self.max_depth} "
+                             f"and {self.min_depth}")
+        if all(is_concrete(v) for v in (self.grazing_start, self.grazing_end)) and not (
+                float(self.grazing_end) >= float(self.grazing_start)):
+            raise ValueError("DepthNoise.grazing_end must be >= grazing_start")
 
 
 D435 = DepthNoise()
