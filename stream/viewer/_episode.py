@@ -232,6 +232,9 @@ def snapshot(
     `method`; `mesh_resolution` (m, the GPIS mesh's grid); `frontier_share` (cells whose
     frontier score is at least this share of the largest are frontier cells).
     """
+    import jax
+    import jax.numpy as jnp
+
     from nbv.robot import camera_pose
 
     spec = stages.spec
@@ -263,8 +266,7 @@ def snapshot(
         c = _take(candidates, scene)
         valid = np.asarray(c.valid, bool)
         poses = np.asarray(c.pose, np.float64)[valid]
-        cams = np.stack([np.asarray(camera_pose(p, robot)) for p in poses]) if len(poses) else (
-            np.zeros((0, 4, 4)))
+        cams = np.asarray(jax.vmap(camera_pose, (0, None))(jnp.asarray(poses), robot))
         if utility is not None:
             util = np.asarray(_take(utility, scene).total, np.float64)[valid]
         else:

@@ -401,18 +401,14 @@ class StreamReceiver:
 
         from stream.reconstruction import reconstruct_world, subsample
 
-        key = (decoded.camera.depth_shape, decoded.colour is None)
-        fn = self._rebuild.get(key)
+        # the entry point, not inside a jit of ours: it checks the (already unpacked and
+        # checked) calibration eagerly and runs its program without traced checks
+        cloud = reconstruct_world(decoded.camera, decoded.depth, decoded.colour)
+        fn = self._rebuild.get(decoded.camera.depth_shape)
         if fn is None:
-            every = self.every
-
-            @jax.jit
-            def fn(camera, depth, colour):
-                cloud = reconstruct_world(camera, depth, colour)
-                return subsample(cloud, every=every)
-
-            self._rebuild[key] = fn
-        cloud = jax.device_get(fn(decoded.camera, decoded.depth, decoded.colour))
+            fn = self._rebuild[decoded.camera.depth_shape] = jax.jit(
+                lambda c, every=self.every: subsample(c, every=every))
+        cloud = jax.device_get(fn(cloud))
         ok = np.asarray(cloud.valid)
         colours = None if decoded.colour is None else np.asarray(cloud.colours)[ok]
         return np.asarray(cloud.points, np.float32)[ok], colours
