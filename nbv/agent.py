@@ -182,7 +182,8 @@ class CycleRecord(eqx.Module):
     centre, or from the nearest true one when none was met: the pose error at the pick, see
     `nbv.grasp`); `phantoms` (believed bricks with no present true brick within the tracking
     gate after the cycle: false positives of the belief); `lifted_early` (the pick lifted a
-    brick the magnet met above the aimed one, `nbv.grasp.Grasp.early`).
+    brick the magnet met above the aimed one, `nbv.grasp.Grasp.early`); `pick_reason` (why the
+    pick failed, an index of `nbv.grasp.GRASP_REASONS`; 0 lifted, 1 none aimed).
     """
 
     pose: Float[Array, "3"]
@@ -201,6 +202,7 @@ class CycleRecord(eqx.Module):
     pick_offset: Float[Array, ""]
     phantoms: Int[Array, ""]
     lifted_early: Bool[Array, ""]
+    pick_reason: Int[Array, ""]
 
 
 class EpisodeResult(NamedTuple):

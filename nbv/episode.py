@@ -345,6 +345,7 @@ def cycle(ops: _Ops, carry: LoopCarry, weights: UtilityWeights, record: bool = F
         pick_offset=outcome.grasp.offset,
         phantoms=ops.phantoms(state),
         lifted_early=outcome.success & outcome.grasp.early,
+        pick_reason=outcome.grasp.reason,
     )
     nxt = LoopCarry(state, maps, view, covered_ever, pile_ever, observed, sensor_key, choice_key)
     return nxt, rec, (decided, cands, util)

@@ -30,7 +30,19 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-__all__ = ["Grasp", "GraspSpec", "grasp", "top_face"]
+__all__ = ["GRASP_REASONS", "Grasp", "GraspSpec", "grasp", "top_face"]
+
+# Why a grasp failed (`Grasp.reason`), the first rule in this order that it broke.
+GRASP_REASONS = (
+    "lifted",  # 0: success
+    "no attempt",  # 1: no believed brick was aimed at
+    "nothing met",  # 2: the vertical line at the aim meets no top face
+    "met too low",  # 3: the contact lies more than height_tolerance below the aimed face
+    "met by the arm",  # 4: the contact lies above the pre-grasp pose (approach_height)
+    "off centre",  # 5: the aim is farther than centre_tolerance from the met face's centre
+    "tilted",  # 6: the met face is tilted beyond max_tilt
+    "out of reach",  # 7: the met brick is beyond the arm's reach
+)
 
 
 class GraspSpec(eqx.Module):
@@ -56,7 +68,9 @@ class Grasp(eqx.Module):
     from the aim to the met face's centre; to the nearest true top-face centre when none was
     met: the pose error at the pick); `tilt` `float[]` (rad, of the met face, 0 if none);
     `early` `bool[]` (contact more than `height_tolerance` above the aimed face: something lay
-    on the believed brick; the robot senses this from where its guarded move stopped).
+    on the believed brick; the robot senses this from where its guarded move stopped);
+    `reason` `int[]` (why it failed, an index of `GRASP_REASONS`; 0 on success). Metrics only:
+    the robot senses the contact height, not which rule failed.
     """
 
     brick: Int[Array, ""]
@@ -65,6 +79,7 @@ class Grasp(eqx.Module):
     offset: Float[Array, ""]
     tilt: Float[Array, ""]
     early: Bool[Array, ""]
+    reason: Int[Array, ""]
 
 
 def top_face(
@@ -129,14 +144,17 @@ def grasp(
     offset = jnp.where(any_met, offset_all[highest], jnp.where(jnp.any(present), nearest, 0.0))
     tilt = jnp.where(any_met, jnp.arccos(jnp.clip(nz[highest], -1.0, 1.0)), 0.0)
     rise = z[highest] - aim[2]  # where the contact is, above the aimed face
-    success = (
-        any_met
-        & reachable[highest]
-        & (rise >= -spec.height_tolerance)
-        & (rise <= spec.approach_height)
-        & (offset <= spec.centre_tolerance)
-        & (tilt <= spec.max_tilt)
-    )
+    rules = jnp.stack([
+        attempt,
+        any_met,
+        rise >= -spec.height_tolerance,
+        rise <= spec.approach_height,
+        offset <= spec.centre_tolerance,
+        tilt <= spec.max_tilt,
+        reachable[highest],
+    ])
+    success = jnp.all(rules)
+    reason = jnp.where(success, 0, 1 + jnp.argmin(rules))
     return Grasp(
         brick=jnp.where(any_met, highest, -1).astype(jnp.int32),
         success=success,
@@ -144,4 +162,5 @@ def grasp(
         offset=offset.astype(dtype),
         tilt=tilt.astype(dtype),
         early=any_met & (rise > spec.height_tolerance),
+        reason=reason.astype(jnp.int32),
     )

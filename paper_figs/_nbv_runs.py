@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nbv.bound import pick_bound
 from nbv.candidates import CandidateSpec
 from nbv.episode import EpisodeSpec, Stages, run_episodes
 from nbv.gpis_adapter import GPISMapSpec
@@ -417,6 +418,43 @@ def benchmark_records(
                     record=(method == "ours"),
                     perceiver=perceiver,
                 )
+    return res
+
+
+def bound_records(out: Path, quick: bool, split: str = "eval") -> dict:
+    """``{case: records}`` of the perfect-knowledge pick bound (`nbv.bound.pick_bound`) on
+    Table 4.2's slots of `split`, with the loop's spec, piles and cycle budget: per cycle
+    ``[T, runs]`` the cumulative `bricks_percent`, `falls`, `brick` (-1 none) and `pickable`
+    (bricks liftable and in reach before the pick). No sensor, no views, no driving: a bound,
+    labelled so in every table."""
+    slots = benchmark_slots(quick, split)
+    groups = [[s for k in CASES for s in slots[k]]] if quick else [slots[k] for k in CASES]
+    res = {}
+    for i, group in enumerate(groups):
+
+        def compute(group=group):
+            model, _, _ = case_model(group[0][0], quick)
+            spec = episode_spec(quick, "oracle")
+            sims = slot_piles(out, group, quick)
+            bound = jax.device_get(jax.jit(jax.vmap(lambda s: pick_bound(model, s, spec)))(sims))
+            brick = np.asarray(bound.brick).T  # [T, runs]
+            initial = np.asarray(bound.initial).sum(-1)
+            return {
+                "bricks_percent": 100.0 * np.cumsum(brick >= 0, 0) / np.maximum(initial, 1),
+                "falls": np.asarray(bound.falls).T,
+                "brick": brick,
+                "pickable": np.asarray(bound.pickable).T,
+                "healthy": np.asarray(bound.healthy).T,
+            }
+
+        r = cached(out, f"nbv_{spec_tag(quick, 'oracle')}_bound_{split}{i}", compute)
+        if quick:
+            start = 0
+            for k in CASES:
+                res[k] = {f: v[:, start : start + len(slots[k])] for f, v in r.items()}
+                start += len(slots[k])
+        else:
+            res[CASES[i]] = r
     return res
 
 

@@ -34,6 +34,7 @@ from paper_figs._nbv_runs import (  # noqa: E402
     PERCEIVERS,
     SETTINGS,
     benchmark_records,
+    bound_records,
     mean_std,
     paired,
     paired_text,
@@ -144,6 +145,36 @@ def _rows(res, quick: bool, label: str, section: str) -> list[Row]:
     return rows
 
 
+def _bound_rows(bound, res, quick: bool, label: str, section: str) -> list[Row]:
+    """The perfect-knowledge pick bound per case, and the main perceiver's loop against it."""
+    s = SETTINGS[quick]
+    rows = []
+    for k in CASES:
+        b = bound[k]
+        falls = np.asarray(b["falls"]).sum(0)
+        stuck = int((np.asarray(b["brick"]) < 0).sum())
+        rows.append(Row(
+            f"4.2 case {k}{section}",
+            "perfect-knowledge pick bound (no sensor, no views): bricks %",
+            THESIS[k]["ours"][0],
+            mean_std(b["bricks_percent"][-1]),
+            f"{label}; the true poses every cycle, the highest brick the magnet lifts from a "
+            f"base pose of the loop's rings, {s['cycles']} picks at most (`nbv.bound`); cycles "
+            f"with no such brick: {stuck}; falls per run max {int(falls.max())} (total "
+            f"{int(falls.sum())})",
+        ))
+    ours = np.concatenate([res[k]["ours"]["bricks_percent"][-1] for k in CASES])
+    top = np.concatenate([bound[k]["bricks_percent"][-1] for k in CASES])
+    rows.append(Row(
+        f"4.2 paired{section}",
+        f"bound - ours: bricks % (every scene of the three cases, {label})",
+        "",
+        paired_text(paired(top, ours), " points"),
+        "what perception and planning lose against the same piles and budget",
+    ))
+    return rows
+
+
 def run(quick: bool, out: Path) -> list[Row]:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -153,6 +184,9 @@ def run(quick: bool, out: Path) -> list[Row]:
             _figure(res, out)
         section = "" if perceiver == MAIN_PERCEIVER else f" ({perceiver})"
         rows += _rows(res, quick, f"{PERCEIVER_NAMES[perceiver]}, evaluation runs", section)
+        if perceiver == MAIN_PERCEIVER:
+            bound = bound_records(out, quick)
+            rows += _bound_rows(bound, res, quick, "evaluation runs", section)
     dev = benchmark_records(out, quick, split="dev", perceiver=MAIN_PERCEIVER)
     rows += _rows(dev, quick, f"{PERCEIVER_NAMES[MAIN_PERCEIVER]}, development runs", " (dev)")
     return rows

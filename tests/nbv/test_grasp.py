@@ -133,3 +133,22 @@ def test_no_attempt_lifts_nothing_and_vmaps():
         assert int(batch.brick[i]) == int(loop[i].brick)
         assert bool(batch.success[i]) == bool(loop[i].success)
     assert bool(batch.success[0]) and int(batch.brick[1]) == -1 and not bool(batch.success[1])
+
+
+def test_the_failure_reason_names_the_first_rule_broken():
+    from nbv.grasp import GRASP_REASONS
+
+    world = scene(([0.0, 0.0, 0.1], [0.0, 0.0, 0.0]))
+    R = world[1][0]
+    reason = lambda g: GRASP_REASONS[int(g.reason)]  # noqa: E731
+    assert reason(attempt([0.0, 0.0, 0.1], R, world)) == "lifted"
+    assert reason(attempt([0.0, 0.5, 0.1], R, world)) == "nothing met"
+    assert reason(attempt([0.0, 0.0, 0.35], R, world)) == "met too low"
+    assert reason(attempt([0.0, 0.0, -0.3], R, world)) == "met by the arm"
+    assert reason(attempt([0.15, 0.0, 0.1], R, world)) == "off centre"
+    assert reason(attempt([0.0, 0.0, 0.1], R, world, reachable=[False])) == "out of reach"
+    tilted = scene(([0.0, 0.0, 0.1], [0.5, 0.0, 0.0]))
+    assert reason(attempt([0.0, 0.0, 0.1], tilted[1][0], tilted)) == "tilted"
+    none = grasp(jnp.zeros(3), R, jnp.asarray(BRICK), *world, jnp.ones(1, bool),
+                 jnp.ones(1, bool), jnp.bool_(False), SPEC)
+    assert reason(none) == "no attempt"
