@@ -11,7 +11,10 @@ program that jits it again inside its own `jax.jit` sees JAX's wrapper).
 - `check_pose(T, dtype)`: a finite rigid `4 x 4` transform (``RᵀR = I``, ``det R > 0`` within
   a tolerance of the dtype, bottom row ``(0, 0, 0, 1)``);
 - `check_rotation(R, dtype)`: the same for a `3 x 3` rotation;
-- `check_positive(x, what)`: a finite number ``> 0``;
+- `check_positive(x, what)`: a finite number ``> 0``; `check_nonnegative(x, what)`: ``>= 0``;
+  `check_finite(x, what)`: finite;
+- `check_count(value, what, minimum)`: a static integer option (a size, a step, a count) of at
+  least `minimum`, not a bool, a fraction or NaN;
 - `clear_errors(fn)`: the decorator above.
 """
 
@@ -28,7 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "check_count",
+    "check_finite",
     "check_intrinsics",
+    "check_nonnegative",
     "check_pose",
     "check_positive",
     "check_rotation",
@@ -171,6 +177,41 @@ def check_positive(x, what: str):
     return eqx.error_if(x, ~jnp.all(jnp.isfinite(x) & (x > 0)), f"{what} must be finite and > 0")
 
 
+def check_nonnegative(x, what: str):
+    """`x` (a number or an array), each entry finite and ``>= 0``; a clear error otherwise."""
+    if is_concrete(x):
+        v = np.asarray(x, np.float64)
+        if not (np.all(np.isfinite(v)) and np.all(v >= 0)):
+            raise ValueError(f"{what} must be finite and >= 0, got {v}")
+        return x
+    return eqx.error_if(x, ~jnp.all(jnp.isfinite(x) & (x >= 0)), f"{what} must be finite and >= 0")
+
+
+def check_finite(x, what: str):
+    """`x` (a number or an array), every entry finite; a clear error otherwise."""
+    if is_concrete(x):
+        v = np.asarray(x, np.float64)
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{what} must be finite, got {v}")
+        return x
+    return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"{what} must be finite")
+
+
+def check_count(value, what: str, minimum: int = 1) -> int:
+    """`value` as an `int`: a static integer option (a Python or numpy integer, or a float
+    holding a whole number) of at least `minimum`. **Raises:** `ValueError` naming `what` for a
+    bool, a fraction, NaN, a non-number or a smaller value."""
+    try:
+        v = np.asarray(value)
+    except Exception:  # noqa: BLE001  (a tracer, or anything that is no number)
+        v = np.asarray(None)
+    whole = v.ndim == 0 and (np.issubdtype(v.dtype, np.integer) or (
+        np.issubdtype(v.dtype, np.floating) and np.isfinite(v) and float(v).is_integer()))
+    if not whole or int(v) < minimum:
+        raise ValueError(f"{what} must be an integer >= {minimum}, got {value!r}")
+    return int(v)
+
+
 def check_true(ok, message: str, x=None):
     """A rule on values that may be traced: `ok` (a bool, or a boolean array, all true) or a
     `ValueError` with `message` (through `equinox.error_if` on `x` when traced; `x` returned)."""
@@ -188,7 +229,7 @@ def check_options(owner: str, **rules) -> None:
     spec built inside `jit`, or learned) are skipped. **Raises:** `ValueError` naming the
     first field that breaks its rule."""
     for name, (value, ok, rule) in rules.items():
-        if not is_concrete(value):
+        if not all(is_concrete(leaf) for leaf in jax.tree.leaves(value)):  # a tuple of tracers
             continue
         v = np.asarray(value, np.float64)
         if not bool(np.all(ok(v))):
