@@ -10,11 +10,17 @@
 
 **The input contract** (`tests/frontiers/test_frontiers_bad_input.py`): grids are integer arrays of
 2 or 3 dims holding only FREE, OCCUPIED and UNKNOWN (checked for concrete grids: raw map_server
-pixels are refused with a hint; inside a caller's `jit` values are not checked); robot cells
-are integer indices inside the grid; options (`FrontierSpec`, capacities) are checked when
-made; map YAML and images, and CARMEN logs, are refused with the file and the reason when they
-cannot be read faithfully (an empty or malformed YAML, bad numbers, a bad or truncated image,
-a FLASER line without its full tail).
+pixels are refused with a hint; inside a caller's `jit` values are not checked: a pass over the
+grid would cost 5 % of a jitted detection) with a finite origin; robot cells are integer
+indices inside the grid (also under `jit` and `vmap`); options (`FrontierSpec`, its
+`min_group_size` a whole number, capacities) are checked when made; map YAML and images, and
+CARMEN logs, are refused with the file and the reason when they cannot be read faithfully (an
+empty or malformed YAML, bad numbers, a `negate` other than 0 or 1, a bad or truncated image, a
+FLASER line without its full tail). Scans (`frontiers.scans`): resolutions and ranges must be
+finite and > 0, noise sigmas >= 0, poses finite, ranges and angles of one length, log-odds
+parameters finite with min <= max, thresholds `occupied >= free` (a `ValueError`, also when a
+caller's `jit` runs, for `integrate_scan_jax`'s pose and `world_to_cell`'s point); beams that
+are NaN, infinite or past the drop range are masked.
 """
 
 # the submodules the docstring names, reachable as attributes after `import frontiers`

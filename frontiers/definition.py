@@ -25,6 +25,8 @@ import itertools
 import equinox as eqx
 import numpy as np
 
+from checks import check_count
+
 __all__ = ["FrontierSpec", "neighbour_offsets", "valid_neighbourhoods"]
 
 _VALID = {2: (4, 8), 3: (6, 18, 26)}
@@ -77,8 +79,7 @@ class FrontierSpec(eqx.Module):
         for name in ("neighbourhood", "connectivity"):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)}")
-        if int(self.min_group_size) < 1:
-            raise ValueError(f"min_group_size must be >= 1, got {self.min_group_size}")
+        check_count(self.min_group_size, "min_group_size")
 
     def check_ndim(self, ndim: int) -> None:
         """Raise unless both neighbourhoods suit a grid of `ndim` dimensions."""

@@ -18,6 +18,8 @@ import yaml
 from jaxtyping import Array, Float, Int8
 from PIL import Image
 
+from checks import check_true
+
 FREE = 0
 OCCUPIED = 100
 UNKNOWN = -1
@@ -78,6 +80,8 @@ class OccupancyGrid(eqx.Module):
                 f"origin must have one coordinate per grid axis ({cells.ndim}), "
                 f"got shape {origin.shape}"
             )
+        if not np.all(np.isfinite(origin)):
+            raise ValueError(f"origin must be finite, got {origin.tolist()}")
         return cls(jnp.asarray(cells), jnp.asarray(resolution, float), jnp.asarray(origin))
 
 
@@ -201,11 +205,14 @@ def load_map_yaml(path: str | Path) -> OccupancyGrid:
                          f"and {occupied}")
     if len(origin) > 2 and origin[2] != 0.0:
         raise ValueError(f"{path}: rotated map origins (yaw {origin[2]}) are not supported")
+    negate = meta.get("negate", 0)
+    if negate not in (0, 1):  # False and True too; map_server reads an int
+        raise ValueError(f"{path}: negate must be 0 or 1, got {negate!r}")
     return load_map_image(
         path.parent / str(meta["image"]),
         resolution=resolution,
         origin=origin[:2],
-        negate=bool(meta.get("negate", 0)),
+        negate=bool(negate),
         occupied_thresh=occupied,
         free_thresh=free,
         mode=str(meta.get("mode", "trinary")),
@@ -215,9 +222,12 @@ def load_map_yaml(path: str | Path) -> OccupancyGrid:
 def world_to_cell(grid: OccupancyGrid, point: Float[Array, " ndim"]) -> Array:
     """Index (row-major: `(row, col)` or `(z, row, col)`) of the cell holding world `point`.
 
-    `point` is `(x, y[, z])` in metres. No bounds check is made here.
+    `point` is `(x, y[, z])` in metres. No bounds check is made here; a point that is not
+    finite is a `ValueError` (eagerly, or when a caller's `jit` runs).
     """
-    xyz = (jnp.asarray(point) - grid.origin) / grid.resolution
+    point = check_true(jnp.all(jnp.isfinite(jnp.asarray(point))),
+                       "world_to_cell: the point must be finite", jnp.asarray(point))
+    xyz = (point - grid.origin) / grid.resolution
     return jnp.floor(xyz[::-1]).astype(jnp.int32)
 
 

@@ -40,6 +40,7 @@ import numba
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int8
 
+from checks import check_finite, check_nonnegative, check_positive, is_concrete
 from frontiers.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 __all__ = [
@@ -170,7 +171,10 @@ def simulate_scan(
     **Returns:** `float[n]` ranges in metres: the distance along the beam at which it enters the
     first blocking cell (0 if the sensor's own cell blocks), or `max_range` for a no-return
     (nothing within `max_range`, or the beam left the map). Poses outside the map give no-returns.
+    **Raises:** `ValueError` for a `resolution` or `max_range` that is not finite and > 0.
     """
+    resolution = check_positive(resolution, "simulate_scan: resolution")
+    max_range = check_positive(max_range, "simulate_scan: max_range")
     if max_steps is None:
         max_steps = _dda_steps(float(max_range), float(resolution))
     dtype = jnp.result_type(float)
@@ -217,8 +221,11 @@ def add_range_noise(
     **Arguments:** `key` a JAX PRNG key; `ranges` metres; `sigma` standard deviation, metres;
     `max_range` the no-return value.
 
-    **Returns:** noisy ranges, clipped to `[0, max_range)` for returns.
+    **Returns:** noisy ranges, clipped to `[0, max_range)` for returns. **Raises:**
+    `ValueError` for a `sigma` that is not finite and >= 0 or a `max_range` not finite and > 0.
     """
+    sigma = check_nonnegative(sigma, "add_range_noise: sigma")
+    max_range = check_positive(max_range, "add_range_noise: max_range")
     ranges = jnp.asarray(ranges)
     noisy = ranges + sigma * jax.random.normal(key, ranges.shape, ranges.dtype)
     below = jnp.nextafter(jnp.asarray(max_range, ranges.dtype), 0.0)
@@ -358,7 +365,12 @@ class LogOddsMap:
 
     def threshold(self, occupied: float, free: float) -> np.ndarray:
         """Trinary cells by log-odds thresholds: `> occupied` occupied, `< free` free, else
-        unknown (the rasteriser of the shared maps used `+/-0.8`)."""
+        unknown (the rasteriser of the shared maps used `+/-0.8`). **Raises:** `ValueError`
+        unless both are numbers with `occupied >= free` (an inverted pair would mark a cell
+        both, and the later rule would silently win)."""
+        if not float(occupied) >= float(free):  # NaN fails too
+            raise ValueError(f"threshold needs occupied >= free, got occupied={occupied}, "
+                             f"free={free}")
         cells = np.full(self.shape, UNKNOWN, np.int8)
         cells[self.log_odds > occupied] = OCCUPIED
         cells[self.log_odds < free] = FREE
@@ -662,12 +674,25 @@ def integrate_scan_jax(
     (`bool[H, W]`), `resolution` (concrete unless `max_steps` is given) and `origin` (world
     `(x, y)`); `max_steps` defaults to `floor(max_range / resolution) + 3`.
 
-    **Returns:** `MapArrays(log_odds, observed, cells)`.
+    **Returns:** `MapArrays(log_odds, observed, cells)`. **Raises:** `ValueError` (eagerly,
+    or when a caller's `jit` runs) for a pose that is not finite, a `resolution` or
+    `max_range` not finite and > 0, a `drop_range` not > 0, bad `params` (as `integrate_scan`)
+    or ranges and angles that are not 1-D of one length.
     """
+    if np.shape(pose) != (3,):
+        raise ValueError(f"pose must be (x, y, theta), got shape {np.shape(pose)}")
+    if np.ndim(ranges) != 1 or np.shape(angles) != np.shape(ranges):
+        raise ValueError(f"ranges and angles must be 1D of equal length, got {np.shape(ranges)}, "
+                         f"{np.shape(angles)}")
+    pose = check_finite(pose, "integrate_scan_jax: pose")
+    resolution = check_positive(resolution, "integrate_scan_jax: resolution")
+    max_range = check_positive(max_range, "integrate_scan_jax: max_range")
+    if is_concrete(drop_range) and not float(drop_range) > 0:  # NaN too; inf: drop none
+        raise ValueError(f"integrate_scan_jax: drop_range must be > 0, got {drop_range}")
     if max_steps is None:
         max_steps = _integration_steps(float(max_range), float(resolution))
     wide = jnp.result_type(float)
-    coeffs = jnp.asarray(np.asarray(tuple(params), np.float32)).astype(wide)
+    coeffs = jnp.asarray(_coefficients(params)).astype(wide)
     return _integrate_jax(
         jnp.asarray(log_odds, jnp.float32),
         jnp.asarray(observed, bool),

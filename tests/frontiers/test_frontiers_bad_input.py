@@ -6,6 +6,7 @@ from __future__ import annotations
 import gzip
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -20,6 +21,14 @@ from frontiers import (
     load_map_yaml,
 )
 from frontiers.carmen import read_carmen_log
+from frontiers.scans import (
+    LogOddsMap,
+    LogOddsParams,
+    add_range_noise,
+    beam_angles,
+    integrate_scan_jax,
+    simulate_scan,
+)
 
 CELLS = np.full((20, 20), -1, np.int8)
 CELLS[5:15, 5:15] = 0
@@ -129,6 +138,64 @@ ERRORS = [
 ]
 
 
+POSE = np.array([1.0, 1.0, 0.0])
+NAN_POSE = np.array([np.nan, 1.0, 0.0])
+
+
+def _integrate(pose=POSE, resolution=0.1, ranges=None, **kw):
+    ranges = np.ones(8) if ranges is None else ranges
+    return integrate_scan_jax(np.zeros((20, 20), np.float32), np.zeros((20, 20), bool),
+                              resolution, np.zeros(2), pose, ranges, beam_angles(8),
+                              max_range=1.5, **kw)
+
+
+def _scan(resolution=0.1, max_range=2.0):
+    return simulate_scan(CELLS, resolution, np.zeros(2), POSE, beam_angles(8), max_range)
+
+
+# found by the fresh probes of issue 27 (.devout/probes27.py): each was silent or obscure
+ERRORS += [
+    ("grid origin NaN", lambda t: OccupancyGrid.from_array(CELLS, origin=[np.nan, 0.0]),
+     ValueError, "origin must be finite"),
+    ("map image origin inf", lambda t: load_map_image(_file(t, "m.pgm", PGM),
+                                                      origin=(np.inf, 0.0)),
+     ValueError, "origin must be finite"),
+    ("world_to_cell of a NaN point", lambda t: frontiers.world_to_cell(
+        OccupancyGrid.from_array(CELLS), np.array([np.nan, 0.5])),
+     ValueError, "the point must be finite"),
+    ("simulate_scan resolution 0", lambda t: _scan(resolution=0.0),
+     ValueError, "resolution must be finite and > 0"),
+    ("simulate_scan max_range NaN", lambda t: _scan(max_range=float("nan")),
+     ValueError, "max_range must be finite and > 0"),
+    ("simulate_scan max_range < 0", lambda t: _scan(max_range=-2.0),
+     ValueError, "max_range must be finite and > 0"),
+    ("range noise sigma < 0", lambda t: add_range_noise(jax.random.key(0), np.ones(8), -0.1, 2.0),
+     ValueError, "sigma must be finite and >= 0"),
+    ("range noise sigma NaN", lambda t: add_range_noise(jax.random.key(0), np.ones(8), np.nan,
+                                                        2.0),
+     ValueError, "sigma must be finite and >= 0"),
+    ("integrate_scan_jax NaN pose", lambda t: _integrate(pose=NAN_POSE),
+     ValueError, "pose must be finite"),
+    ("integrate_scan_jax resolution 0", lambda t: _integrate(resolution=0.0),
+     ValueError, "resolution must be finite and > 0"),
+    ("integrate_scan_jax clamps inverted",
+     lambda t: _integrate(params=LogOddsParams(clamp_min=3.0, clamp_max=-2.0)),
+     ValueError, "bad log-odds parameters"),
+    ("integrate_scan_jax ranges of another length", lambda t: _integrate(ranges=np.ones(5)),
+     ValueError, "1D of equal length"),
+    ("min_group_size NaN", lambda t: FrontierSpec(min_group_size=float("nan")),
+     ValueError, "min_group_size must be an integer >= 1"),
+    ("min_group_size 2.5", lambda t: FrontierSpec(min_group_size=2.5),
+     ValueError, "min_group_size must be an integer >= 1"),
+    ("threshold occupied < free",
+     lambda t: LogOddsMap.empty((4, 4), 0.1, (0.0, 0.0)).threshold(-1.0, 1.0),
+     ValueError, "occupied >= free"),
+    ("map yaml negate as a string", lambda t: load_map_yaml(_yaml(
+        t, 'image: map.pgm\nresolution: 0.05\nnegate: "false"\n')),
+     ValueError, "negate must be 0 or 1"),
+]
+
+
 @pytest.mark.parametrize("call, kind, text", [c[1:] for c in ERRORS], ids=[c[0] for c in ERRORS])
 def test_bad_input_raises_a_clear_error(call, kind, text, tmp_path):
     with pytest.raises(kind) as err:
@@ -153,3 +220,20 @@ def test_the_good_versions_of_the_same_inputs_work(tmp_path):
 def test_the_documented_submodules_are_attributes():
     assert frontiers.carmen.read_carmen_log is read_carmen_log
     assert frontiers.replay is not None and frontiers.scans is not None
+
+
+@pytest.mark.parametrize("bad", ["pose", "point"])
+def test_inside_jit_the_check_still_fires(bad):
+    """Jitted in the caller's program, the traced checks fire when it runs."""
+    if bad == "pose":
+        fn, arg, text = (lambda p: _integrate(pose=p).log_odds), NAN_POSE, "pose must be finite"
+    else:
+        grid = OccupancyGrid.from_array(CELLS)
+        fn, arg, text = (lambda x: frontiers.world_to_cell(grid, x)), np.array([np.nan, 0.5]), (
+            "the point must be finite")
+    try:
+        jax.block_until_ready(jax.jit(fn)(arg))
+    except Exception as err:  # JAX's runtime error around the check's message
+        assert text in str(err)
+    else:
+        pytest.fail("no error under jit")
