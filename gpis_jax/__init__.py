@@ -24,6 +24,21 @@
   `ground_fill`: how far a ray without a return saw free space; its tolerance from a sensor's
   noise, `sensor_margins`) and the virtual wall
   `virtual_wall`, `VirtualWall`;
+
+**The input contract** (`tests/gpis_jax/test_gpis_bad_input.py`): a `ValueError` naming the
+argument and the rule, eagerly for concrete values and, through `equinox.error_if`, when a
+caller's `jit` runs: kernels whose scale or variance is not finite and > 0, negative noise and
+non-finite data on used rows (`fit`, `fit_hyperparameters`, whose `max_steps`, learning rate
+and tolerances are checked too), intrinsics without positive focal lengths and poses that are
+not finite and rigid (`integrate`, `observe_frame`, `free_space_test`, `virtual_wall`); map
+boxes, cells and capacities (`create_map`), fusion options (`FusionConfig`, `NoiseModel`: depth
+ranges, slopes, noise floors, tolerances, window and wall sizes) when made; the free-space
+test's tolerances (>= 0) and window; static sizes (`nearest_surface`'s chunk, the wall's
+stride); mesh levels, variance caps and PLY colours that are not finite. Masked or flagged,
+never NaN: padding rows (anything, NaN included), points outside the map, non-finite or without
+a normal or with a noise variance <= 0 (counted in `GPISMap.dropped`), queries that are not
+finite (the prior; `nearest_surface`: index -1, distance inf), capacity overflows
+(`pool_overflow`, `cluster_overflow`).
 """
 
 from gpis_jax.distance import NearestSurface, nearest_surface

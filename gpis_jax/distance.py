@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from checks import check_count
 from gpis_jax.map import GPISMap
 
 __all__ = ["NearestSurface", "nearest_surface"]
@@ -71,6 +72,7 @@ def nearest_surface(
     x = jnp.asarray(x, m.dtype)
     if x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"query points must have shape (Q, 3), got {x.shape}")
+    chunk = check_count(chunk, "nearest_surface: chunk")
     q = x.shape[0]
     pad = (-q) % chunk
     xs = jnp.concatenate([x, jnp.zeros((pad, 3), x.dtype)]).reshape(-1, chunk, 3)

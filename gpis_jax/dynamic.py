@@ -71,11 +71,14 @@ variance is several times a real surface's (`tests/gpis_jax/test_dynamic.py`).
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_count, check_nonnegative
 from gpis_jax._camera import (
     backproject,
     check_depth,
@@ -167,6 +170,13 @@ def free_space_test(
     T = check_pose(T_world_cam, dtype)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    if jnp.shape(valid) != points.shape[:1]:
+        raise ValueError(f"valid must have shape {points.shape[:1]}, got {jnp.shape(valid)}")
+    window = check_count(window, "free_space_test: window", 0)
+    # a negative tolerance removes points that lie behind the measured surface: real ones
+    margin = check_nonnegative(margin, "free_space_test: margin")
+    relative = check_nonnegative(relative, "free_space_test: relative")
+    quadratic = check_nonnegative(quadratic, "free_space_test: quadratic")
     return _free_test(points, jnp.asarray(valid, bool), depth, K, T, margin, relative, window,
                       min_depth, max_depth, ground_z, quadratic)
 
@@ -194,9 +204,9 @@ def sensor_margins(
     model (1.7 cm at 0.8 m, 8.4 cm at 2 m), `sensor_margins(0, 0)` for exact frames (the 2 mm
     floor).
     """
-    if min(sigma_0, sigma_z2, sigmas, floor) < 0:
+    if not all(math.isfinite(v) and v >= 0 for v in (sigma_0, sigma_z2, sigmas, floor)):
         raise ValueError(
-            f"sensor_margins needs non-negative values, got sigma_0={sigma_0}, "
+            f"sensor_margins needs finite non-negative values, got sigma_0={sigma_0}, "
             f"sigma_z2={sigma_z2}, sigmas={sigmas}, floor={floor}"
         )
     return dict(margin=floor + sigmas * sigma_0, relative=0.0, quadratic=sigmas * sigma_z2)
@@ -311,6 +321,9 @@ def virtual_wall(
     depth = check_depth(depth, dtype)
     K = check_intrinsics(K, dtype)
     T = check_pose(T_world_cam, dtype)
+    stride = check_count(stride, "virtual_wall: stride")
+    max_edges = check_count(max_edges, "virtual_wall: max_edges")
+    samples = check_count(samples, "virtual_wall: samples")
     return _virtual_wall_jit(
         depth, K, T, jnp.asarray(max_slope, dtype), jnp.asarray(min_gap, dtype),
         jnp.asarray(min_depth, dtype),

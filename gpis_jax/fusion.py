@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_count, check_options, is_concrete
 from gpis_jax._camera import (
     backproject,
     check_depth,
@@ -85,6 +86,18 @@ class NoiseModel(eqx.Module):
     gradient: Float[Array, ""] = eqx.field(default=1e-2, converter=_scalar)
     reference_range: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
     min_cos: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
+
+    def __check_init__(self):
+        # a variance <= 0 would drop every point (`insert_points`), a min_cos of 0 divides by 0
+        positive = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        check_options("NoiseModel", position=(self.position, *positive),
+                      gradient=(self.gradient, *positive),
+                      reference_range=(self.reference_range, *positive),
+                      min_cos=(self.min_cos, lambda v: (v > 0) & (v <= 1), "in (0, 1]"))
+
+
+_NONNEG = (lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+_POSITIVE = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
 
 
 class FusionConfig(eqx.Module):
@@ -134,6 +147,28 @@ class FusionConfig(eqx.Module):
     wall_edges: int = eqx.field(default=4096, static=True)
     wall_samples: int = eqx.field(default=8, static=True)
     wall_frustum: bool = eqx.field(default=False, static=True)
+
+    def __check_init__(self):
+        # numbers are checked when concrete (a config built or changed under `jit` is not)
+        check_options(
+            "FusionConfig", min_depth=(self.min_depth, *_NONNEG),
+            max_slope=(self.max_slope, *_POSITIVE), min_noise=(self.min_noise, *_NONNEG),
+            min_grad_noise=(self.min_grad_noise, *_NONNEG), min_move=(self.min_move, *_NONNEG),
+            min_change=(self.min_change, *_NONNEG), margin=(self.margin, *_NONNEG),
+            relative=(self.relative, *_NONNEG), quadratic=(self.quadratic, *_NONNEG),
+            wall_noise=(self.wall_noise, *_POSITIVE),
+            wall_grad_noise=(self.wall_grad_noise, *_POSITIVE),
+            wall_min_gap=(self.wall_min_gap, *_NONNEG), wall_near=(self.wall_near, *_NONNEG),
+        )
+        if is_concrete(self.max_depth) and is_concrete(self.min_depth) and not (
+                float(self.max_depth) > float(self.min_depth)):  # NaN fails too; inf is no limit
+            raise ValueError(f"FusionConfig.max_depth must be > min_depth, got {self.max_depth} "
+                             f"and {self.min_depth}")
+        if self.ground_z is not None:
+            check_options("FusionConfig", ground_z=(self.ground_z, np.isfinite, "finite"))
+        check_count(self.window, "FusionConfig.window", 0)
+        for name in ("wall_stride", "wall_edges", "wall_samples"):
+            check_count(getattr(self, name), f"FusionConfig.{name}")
 
 
 class FrameStats(NamedTuple):

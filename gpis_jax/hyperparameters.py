@@ -37,7 +37,7 @@ from jax import lax
 from jax.scipy.linalg import solve_triangular
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from checks import is_concrete
+from checks import check_count, check_nonnegative, check_positive, is_concrete
 from gpis_jax.gp import _default_jitter, _masked_matrix, covariance_matrix, training_targets
 from gpis_jax.kernels import Kernel
 
@@ -184,6 +184,11 @@ def fit_hyperparameters(
     """
     if method not in ("bfgs", "adam"):
         raise ValueError(f"method must be 'bfgs' or 'adam', got {method!r}")
+    max_steps = check_count(max_steps, "fit_hyperparameters: max_steps")
+    # a negative rate would climb the NLML: the "fit" would be the worst kernel nearby
+    check_positive(learning_rate, "fit_hyperparameters: learning_rate")
+    check_nonnegative(rtol, "fit_hyperparameters: rtol")
+    check_nonnegative(atol, "fit_hyperparameters: atol")
     if not jax.tree_util.tree_leaves(eqx.filter(kernel, eqx.is_inexact_array)):
         raise ValueError("the kernel has no array parameters to fit")
     args = _prepare(x, y, noise, valid, grad, grad_noise, grad_valid)

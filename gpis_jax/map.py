@@ -282,11 +282,13 @@ def create_map(
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     lower_np = np.asarray(lower, np.float64)
     upper_np = np.asarray(upper, np.float64)
-    if lower_np.shape != (3,) or upper_np.shape != (3,) or not np.all(upper_np > lower_np):
-        raise ValueError(f"need lower < upper, both of shape (3,); got {lower_np}, {upper_np}")
-    if not (cell > 0 and leaf_per_cell >= 2 and leaf_per_cell % 2 == 0):
+    if lower_np.shape != (3,) or upper_np.shape != (3,) or not np.all(upper_np > lower_np) or (
+            not np.all(np.isfinite(lower_np) & np.isfinite(upper_np))):
+        raise ValueError(f"need finite lower < upper, both of shape (3,); got {lower_np}, "
+                         f"{upper_np}")
+    if not (np.isfinite(cell) and cell > 0 and leaf_per_cell >= 2 and leaf_per_cell % 2 == 0):
         raise ValueError(
-            f"need cell > 0 and an even leaf_per_cell >= 2, got {cell}, {leaf_per_cell}"
+            f"need a finite cell > 0 and an even leaf_per_cell >= 2, got {cell}, {leaf_per_cell}"
         )
     for name, value in (
         ("max_points", max_points),
@@ -424,8 +426,9 @@ def insert_points(
     mean would not belong to the point kept). It then merges with the voxel's mapped point by
     `_fuse` (both real), replaces it (a real measurement over a virtual point, or virtual over
     virtual), leaves it (virtual over real), or takes a free point slot. Points outside the
-    grid, points with a non-finite value or a noise variance that is not positive, and points
-    finding no free slot are counted in `dropped`. A fusion that would move
+    grid, points with a non-finite value, a normal shorter than 1/2 (a zero normal: no
+    orientation) or a noise variance that is not positive, and points finding no free slot are
+    counted in `dropped`. A fusion that would move
     the point by at most `min_move` (metres), turn its normal by at most `min_move / leaf`
     radians and change its noise variances by at most the fraction `min_change` is skipped:
     the point and its clusters stay as they are, so that re-observing a converged surface
@@ -445,7 +448,10 @@ def insert_points(
         if a.shape != (p_count,):
             raise ValueError(f"{name} must have shape ({p_count},), got {a.shape}")
     finite = jnp.all(jnp.isfinite(x) & jnp.isfinite(n), -1) & jnp.isfinite(s) & jnp.isfinite(g)
-    usable = finite & (s > 0) & (g > 0)
+    # a zero (or nearly zero) normal is no surface orientation: the fit would read it as a
+    # vanishing gradient of the field
+    oriented = jnp.sum(n * n, -1) > 0.25
+    usable = finite & oriented & (s > 0) & (g > 0)
     coords, inside = _voxel_coords(m, x)
     outside = ok & ~(usable & inside)  # counted in `dropped`, not lost silently
     ok = ok & usable & inside

@@ -118,6 +118,8 @@ def marching_cubes(
     that does not cross `level` (inside the mask) gives an empty mesh.
     """
     measure = require("skimage.measure")
+    if not np.isfinite(level):  # a NaN level crosses nothing: an empty mesh would hide it
+        raise ValueError(f"marching_cubes: level must be finite, got {level}")
     volume = np.asarray(volume, np.float64)
     lower, upper, shape = _box(lower, upper, volume.shape)
     if not np.all(np.isfinite(volume)):
@@ -164,6 +166,8 @@ def field_mesh(
         s = f(x)
         return s.distance, s.variance
 
+    if max_variance is not None and not max_variance >= 0:  # NaN too: it would mask all
+        raise ValueError(f"field_mesh: max_variance must be >= 0 or None, got {max_variance}")
     values = evaluate_grid(distance_and_variance, lower, upper, shape, args=(field,),
                            batch_size=batch_size)
     distance, variance = (np.asarray(a) for a in values)
@@ -211,6 +215,8 @@ def write_ply(
         if c.shape != v.shape:
             raise ValueError(f"colors must have shape {v.shape}, got {c.shape}")
         if not np.issubdtype(c.dtype, np.integer):
+            if not np.all(np.isfinite(c)):  # NaN would be cast to an arbitrary byte
+                raise ValueError("colors must be finite")
             c = np.round(np.clip(c, 0, 1) * 255)
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
         columns.append(c.astype(np.uint8))
