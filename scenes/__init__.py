@@ -14,6 +14,18 @@
 - sensor noise: `DepthNoise`, `D435`, `L515`, `L515_SUNLIGHT`, `add_depth_noise`;
 - ground truth: `object_poses`, `scene_sdf`, `visible_pixels`, `visible_masks`,
   `visible_area`.
+
+**The input contract** (`tests/scenes/test_scenes_bad_input.py`): object specs (brick classes,
+poses, extents, rgba in [0, 1]), height fields (finite heights, sizes and centre), contact
+settings (`ContactSettings`: timestep, solver, cone, friction, density, capacities), a single
+`Camera` (finite `K` with `fx, fy > 0`, a finite rigid pose, an image), depth noise
+(`DepthNoise`) and pile centres are refused by name when made; the physics entry points refuse
+a negative step count and `settle` a `check_every` < 1 (it would never end); `look_at` refuses
+points that are not finite (eagerly, or when a caller's `jit` runs); `render` a `max_depth` <=
+0, and a camera made inside `jit` that is no camera renders nothing (`valid` all false) rather
+than a mirrored frame; shapes that do not match (`init_state`'s `removed`, `scene_sdf`'s
+points, a frame and its camera) are errors. Flagged: non-finite or unhealthy states
+(`SimState.ok`), picks of no present object (`PickResult.valid`).
 """
 
 from scenes.bricks import BLUE, BRICK_EXTENTS, BRICK_RGBA, CLASS_NAMES, GREEN, ORANGE

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from checks import check_intrinsics, check_pose, is_concrete
+from checks import check_intrinsics, check_pose, check_true, is_concrete
 
 __all__ = [
     "Camera",
@@ -109,14 +109,17 @@ def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) 
 
     The camera's z axis points at the target, x is `forward x up` (right in the image) and y
     completes the frame (down in the image). When the view is parallel to `up` (straight down,
-    say), the world y axis serves as `up` instead. `eye == target` is an error (checked with
-    `equinox.error_if`).
+    say), the world y axis serves as `up` instead. `eye == target`, and a point or `up` that is
+    not finite, are errors (a `ValueError` eagerly, `equinox.error_if` under `jit`).
     """
     eye, target, up = (jnp.asarray(a, float) for a in (eye, target, up))
     forward = target - eye
-    forward = eqx.error_if(
-        forward, jnp.linalg.norm(forward) < 1e-9, "look_at: the eye equals the target"
-    )
+    finite = jnp.all(jnp.isfinite(eye)) & jnp.all(jnp.isfinite(target)) & jnp.all(
+        jnp.isfinite(up))
+    # eagerly a ValueError, under `jit` `equinox.error_if` (`checks.check_true`)
+    forward = check_true(finite, "look_at: eye, target and up must be finite", forward)
+    forward = check_true(jnp.linalg.norm(forward) >= 1e-9, "look_at: the eye equals the target",
+                         forward)
     z = _normalise(forward)
     parallel = jnp.linalg.norm(jnp.cross(z, _normalise(up))) < 1e-6
     up = jnp.where(parallel, jnp.array([0.0, 1.0, 0.0], z.dtype), up)

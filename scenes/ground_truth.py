@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from checks import is_concrete
 from scenes import _raycast
 from scenes._geometry import quat_to_matrix, safe_norm
 from scenes.camera import Camera, pixel_rays
@@ -106,6 +107,8 @@ def scene_sdf(
 
     **Returns:** `(P,)` signed distances (see the module docstring for the ground's).
     """
+    if jnp.ndim(points) != 2 or jnp.shape(points)[1] != 3:
+        raise ValueError(f"scene_sdf: points must have shape (P, 3), got {jnp.shape(points)}")
     pos, quat = object_poses(model, qpos)
     R = quat_to_matrix(quat)
     present = jnp.ones(model.n_objects, bool) if removed is None else ~removed
@@ -146,8 +149,11 @@ def visible_area(
 
     A pixel at z-depth `z` with ray direction `d` (camera-frame z component 1) covers
     `z^2 / (fx fy |d| cos(theta))` of a surface seen at incidence `theta`; `cos(theta)` is clipped
-    below at `min_cos` (grazing pixels would otherwise count without bound).
+    below at `min_cos` (grazing pixels would otherwise count without bound). **Raises:**
+    `ValueError` for a `min_cos` outside (0, 1].
     """
+    if is_concrete(min_cos) and not 0 < float(min_cos) <= 1:
+        raise ValueError(f"visible_area: min_cos must be in (0, 1], got {min_cos}")
     _, dirs = pixel_rays(camera)
     norm_d = jnp.linalg.norm(dirs, axis=-1)
     cos = jnp.abs(jnp.sum(dirs * frame.normal, -1)) / norm_d

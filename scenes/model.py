@@ -44,6 +44,7 @@ import mujoco
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from checks import check_count
 from scenes._mjx import mjx
 from scenes.bricks import BRICK_EXTENTS, BRICK_RGBA, CLASS_NAMES
 
@@ -90,6 +91,36 @@ class ContactSettings:
     density: float = 400.0
     max_geom_pairs: int | None = None
     max_contact_points: int | None = None
+
+    def __post_init__(self):
+        # MuJoCo would refuse most of these with an XML or compiler error naming no option
+        # (or, for a zero timestep and negative friction, simulate nonsense without a word)
+        if not (np.isfinite(self.timestep) and self.timestep > 0):
+            raise ValueError(f"ContactSettings.timestep must be finite and > 0, got "
+                             f"{self.timestep}")
+        for name, allowed in (("solver", ("Newton", "CG", "PGS")),
+                              ("cone", ("pyramidal", "elliptic")),
+                              ("jacobian", ("dense", "sparse", "auto"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"ContactSettings.{name} must be one of {allowed}, got "
+                                 f"{getattr(self, name)!r}")
+        if self.condim not in (1, 3, 4, 6):
+            raise ValueError(f"ContactSettings.condim must be 1, 3, 4 or 6, got {self.condim}")
+        check_count(self.iterations, "ContactSettings.iterations")
+        check_count(self.ls_iterations, "ContactSettings.ls_iterations")
+        for name, size in (("solref", (2,)), ("solimp", (3, 5)), ("friction", (3,))):
+            v = np.asarray(getattr(self, name), np.float64)
+            if v.ndim != 1 or len(v) not in size or not np.all(np.isfinite(v)):
+                raise ValueError(f"ContactSettings.{name} must be {' or '.join(map(str, size))} "
+                                 f"finite numbers, got {getattr(self, name)}")
+        if np.any(np.asarray(self.friction, np.float64) < 0):
+            raise ValueError(f"ContactSettings.friction must be >= 0, got {self.friction}")
+        if not (np.isfinite(self.density) and self.density > 0):
+            raise ValueError(f"ContactSettings.density must be finite and > 0, got "
+                             f"{self.density}")
+        for name in ("max_geom_pairs", "max_contact_points"):
+            if getattr(self, name) is not None:
+                check_count(getattr(self, name), f"ContactSettings.{name}")
 
     def caps(self, n_free: int) -> tuple[int, int]:
         """`(max_geom_pairs, max_contact_points)` for `n_free` free objects; -1: no cap."""
@@ -163,10 +194,14 @@ def brick(cls: int, pos=(0.0, 0.0, 0.1), quat=(1.0, 0.0, 0.0, 0.0), *, free: boo
 
 def primitive(shape: str, extents, rgba, pos, quat=(1.0, 0.0, 0.0, 0.0), *, free=False, label=-1):
     """An `ObjectSpec` for a box, sphere or cylinder (static by default). **Raises:**
-    `ValueError` for extents that are not finite and positive, or a pose that is not finite."""
+    `ValueError` for extents that are not finite and positive, an rgba that is not 4 numbers
+    in [0, 1], or a pose that is not finite."""
     e = np.asarray(extents, np.float64)
     if e.ndim != 1 or not np.all(np.isfinite(e)) or not np.all(e > 0):
         raise ValueError(f"a primitive's extents must be finite and positive, got {extents}")
+    c = np.asarray(rgba, np.float64)
+    if c.shape != (4,) or not np.all((c >= 0) & (c <= 1)):  # NaN fails too
+        raise ValueError(f"a primitive's rgba must be 4 numbers in [0, 1], got {rgba}")
     _check_pose(pos, quat, "a primitive's")
     return ObjectSpec(
         shape,
@@ -314,8 +349,13 @@ def _hfield_xml(ground: HeightField) -> tuple[str, str, np.ndarray]:
     lo, hi = float(h.min()), float(h.max())
     if hi - lo < 1e-6:
         raise ValueError("height field is flat: use ground=None (the plane z = 0)")
-    if ground.half_x <= 0 or ground.half_y <= 0 or ground.base <= 0:
-        raise ValueError("height field half sizes and base depth must be positive")
+    sizes = np.asarray([ground.half_x, ground.half_y, ground.base], np.float64)
+    if not np.all(np.isfinite(sizes) & (sizes > 0)):
+        raise ValueError(f"height field half sizes and base depth must be finite and positive, "
+                         f"got half_x={ground.half_x}, half_y={ground.half_y}, base={ground.base}")
+    centre = np.asarray(ground.centre, np.float64)
+    if centre.shape != (2,) or not np.all(np.isfinite(centre)):
+        raise ValueError(f"height field centre must be 2 finite numbers, got {ground.centre}")
     nrow, ncol = h.shape
     # MJCF lists elevation rows from the top (largest y) down; MuJoCo flips them into data row 0
     # = smallest y, and normalises the values to [0, 1].

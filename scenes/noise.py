@@ -146,6 +146,9 @@ def add_depth_noise(
 
     **Returns:** the `RGBD` with noisy `depth` and reduced `valid` (see the module docstring).
     """
+    if tuple(frame.depth.shape) != (camera.height, camera.width):
+        raise ValueError(f"add_depth_noise: the frame's shape {tuple(frame.depth.shape)} is not "
+                         f"the camera's ({camera.height}, {camera.width})")
     k_drop, k_noise, k_out, k_val = jax.random.split(key, 4)
     z = frame.depth
     theta = incidence_angle(frame, camera)

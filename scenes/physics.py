@@ -37,6 +37,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_count, is_concrete
 from scenes import _mjx
 from scenes._mjx import mjx
 from scenes.model import SceneModel, object_masks
@@ -106,6 +107,9 @@ def init_state(
         raise ValueError(
             f"qpos/qvel must end in ({model.nq},)/({model.nv},); got {qpos.shape}, {qvel.shape}"
         )
+    if removed.shape[-1:] != (model.n_objects,):
+        raise ValueError(f"removed must end in ({model.n_objects},) (one flag an object), got "
+                         f"{removed.shape}")
     ok = jnp.all(jnp.isfinite(qpos), axis=-1) & jnp.all(jnp.isfinite(qvel), axis=-1)
     return SimState(qpos, qvel, removed, ok)
 
@@ -199,8 +203,11 @@ def simulate(model: SceneModel, state: SimState, n_steps: int | Int[Array, ""]) 
     """Advance one scene by `n_steps` MJX steps (traced: no recompilation per count).
 
     Removed objects stay parked. An unhealthy result is rolled back to the input state with
-    `ok = False`; a state that is already not ok is returned unchanged.
+    `ok = False`; a state that is already not ok is returned unchanged. **Raises:**
+    `ValueError` for a concrete `n_steps` < 0 (a traced one is not checked).
     """
+    if is_concrete(n_steps) and not int(n_steps) >= 0:
+        raise ValueError(f"simulate: n_steps must be >= 0, got {n_steps}")
     state = _sanitise(model, state)
     qpos, qvel = _pin(model, state.qpos, state.qvel, state.removed)
     n = jnp.where(state.ok, jnp.asarray(n_steps, jnp.int32), 0)
@@ -230,8 +237,11 @@ def settle(
         window of every present free object, for the scene to count as settled.
 
     **Returns:** a `SettleResult`: the state at the end of the first settled window (or at the
-    cap, or the last healthy window), `settled`, and the number of `steps` taken.
+    cap, or the last healthy window), `settled`, and the number of `steps` taken. **Raises:**
+    `ValueError` for a `max_steps` < 0 or a `check_every` < 1 (which would loop forever).
     """
+    max_steps = check_count(max_steps, "settle: max_steps", 0)
+    check_every = check_count(check_every, "settle: check_every")
     state = _sanitise(model, state)
     qpos, qvel = _pin(model, state.qpos, state.qvel, state.removed)
     # a start that is already unhealthy (a brick below the ground, say) settles to nothing: it

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from checks import is_concrete
 from scenes.model import SceneModel
 from scenes.physics import (
     SimState,
@@ -115,8 +116,10 @@ def pick(
     - `control`: run the un-picked control (static). Without it, falls are measured against
         the state before the pick, which counts creep as falls.
 
-    **Returns:** a `PickResult`.
+    **Returns:** a `PickResult`. **Raises:** `ValueError` for a concrete `steps` < 0.
     """
+    if is_concrete(steps) and not int(steps) >= 0:
+        raise ValueError(f"pick: steps must be >= 0, got {steps}")
     index = jnp.asarray(index)
     n = model.n_objects
     inside = (index >= 0) & (index < n)

@@ -255,6 +255,11 @@ def build_piles(
     The model holds the bricks sorted by class (so worlds with the same bricks share one
     model); each `PileLayout` lists its bricks' indices, for `drop_qpos`.
     """
+    for i, (_, centre) in enumerate(piles):
+        c = np.asarray(centre, np.float64)
+        if c.shape != (2,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"pile {i}: the centre must be (x, y), 2 finite numbers, got "
+                             f"{centre}")
     flat = [(int(c), p) for p, (classes, _) in enumerate(piles) for c in classes]
     order = sorted(range(len(flat)), key=lambda i: flat[i][0])  # stable: by class
     model = brick_model([flat[i][0] for i in order], ground=ground, settings=settings)

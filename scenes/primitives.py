@@ -139,7 +139,12 @@ def rough_ground(
     width: tuple[float, float] = (0.2, 0.6),
     base: float = 0.2,
 ) -> HeightField:
-    """A rough-ground `HeightField`: random Gaussian bumps and dips on z = 0 (numpy, seeded)."""
+    """A rough-ground `HeightField`: random Gaussian bumps and dips on z = 0 (numpy, seeded).
+    **Raises:** `ValueError` for a `spacing` or half size that is not finite and > 0."""
+    sizes = np.asarray([spacing, *half], np.float64)
+    if sizes.shape != (3,) or not np.all(np.isfinite(sizes) & (sizes > 0)):
+        raise ValueError(f"rough_ground: spacing and half sizes must be finite and > 0, got "
+                         f"spacing={spacing}, half={half}")
     rng = np.random.default_rng(seed)
     ncol = int(round(2 * half[0] / spacing)) + 1
     nrow = int(round(2 * half[1] / spacing)) + 1

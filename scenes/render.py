@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from checks import is_concrete, rigid_error, rigid_tolerance
 from scenes import _mjx, _raycast
 from scenes._geometry import quat_to_matrix
 from scenes._mjx import mjx
@@ -149,6 +150,16 @@ def _normals(model: SceneModel, d: mjx.Data, gid, points):
     return n
 
 
+def _camera_ok(camera: Camera) -> Bool[Array, ""]:
+    """Whether a (traced) camera is one: `K` finite with `fx, fy > 0`, the pose finite and
+    rigid (the rules `Camera` checks on concrete values, `checks.check_intrinsics` and
+    `checks.check_pose`)."""
+    K, T = camera.K, camera.T_world_cam
+    err, det = rigid_error(T)
+    return (jnp.all(jnp.isfinite(K)) & (K[0, 0] > 0) & (K[1, 1] > 0) & jnp.all(jnp.isfinite(T))
+            & (err <= rigid_tolerance(T.dtype)) & (det > 0))
+
+
 def render(
     model: SceneModel,
     qpos: Float[Array, " nq"],
@@ -166,17 +177,25 @@ def render(
     - `camera`: a single `Camera` (vmap for batches).
     - `max_depth`: returns farther than this (z-depth, metres) are invalid (D435: about 10 m).
 
-    **Returns:** an `RGBD` of shape `(camera.height, camera.width)`.
+    **Returns:** an `RGBD` of shape `(camera.height, camera.width)`. A camera made inside
+    `jit` (traced, so `Camera` could not check it) whose `K` is not finite with `fx, fy > 0`
+    or whose pose is not finite and rigid renders nothing (`valid` all false), rather than a
+    mirrored or distorted frame; a concrete one was checked when it was made. **Raises:**
+    `ValueError` for a `max_depth` that is not > 0.
     """
     if camera.K.shape != (3, 3) or camera.T_world_cam.shape != (4, 4):
         raise ValueError(
             "render takes one camera (K (3, 3), T_world_cam (4, 4)); vmap over a batch, got "
             f"{camera.K.shape}, {camera.T_world_cam.shape}"
         )
+    if is_concrete(max_depth) and not float(max_depth) > 0:  # NaN too
+        raise ValueError(f"render: max_depth must be > 0, got {max_depth}")
     d = _kinematics(model, qpos)
     origin, dirs = pixel_rays(camera)
     t, gid = _cast(model, d, origin, dirs)
     valid = jnp.isfinite(t) & (t > 0) & (t <= max_depth)
+    if not (is_concrete(camera.K) and is_concrete(camera.T_world_cam)):
+        valid = valid & _camera_ok(camera)
     depth = jnp.where(valid, t, 0.0)
     gid = jnp.where(valid, gid, -1)
     obj = jnp.where(gid >= 0, model.geom_object[jnp.maximum(gid, 0)], -1)
