@@ -19,11 +19,20 @@
 eagerly for concrete values and, through `equinox.error_if`, when a caller's `jit` runs, for poses
 that are not finite and rigid (`transform`, `icp`'s start), intrinsics without positive focal
 lengths and depth scales that are not positive (`from_depth`), mirrors and non-finite matrices
-(`matrix_to_quaternion`), negative or NaN weights (`pca`, rotation means), non-positive thresholds,
-tolerances and leaves (RANSAC, clusters, voxels), boxes with negative extents or a non-rotation,
-inverted or out-of-range filter bounds; PCD files that cannot be read faithfully (`read_pcd`: the
-file and the reason). Masked, never NaN: non-finite points (`make_cloud`), zero-weight rows (`pca`),
-neighbourhoods that span no plane (normals), point sets with no plane (RANSAC's `success` false).
+(`matrix_to_quaternion`, which also refuses scaled and sheared matrices), negative or NaN
+weights (`pca`, rotation means; a rotation mean of nothing is an error eagerly, the identity
+under `jit`), non-positive thresholds, tolerances and leaves (RANSAC, clusters, voxels), boxes
+with negative extents or a non-rotation, inverted or out-of-range filter bounds, zero axes
+(`axis_angle_error`, `plane_basis`); eagerly only (a caller's `jit`, as System 1's, is left
+unchecked so that its program stays as it is; the configs check their numbers when made): search
+radii (`radius_neighbours`, `knn`, `nearest`, `estimate_normals`), region-growing angles,
+thresholds and neighbour indices, float colours outside [0, 1]; `System1Config` and
+`System2Config` numbers, modes and capacities when made; shapes that do not match (`select`'s
+mask, `from_organised`'s mask, ICP's points, weights); PCD files that cannot be read faithfully
+(`read_pcd`: the file and the reason, e.g. a bad VIEWPOINT, integer fields holding NaN, values
+past their type). Masked or flagged, never NaN: non-finite points (`make_cloud`), zero-weight
+rows (`pca`), neighbourhoods that span no plane (normals), point sets with no plane (RANSAC's
+`success` false), ICP without a correspondence (`fitness` 0, never `converged`).
 """
 
 from pose.boxes import OrientedBox, box_corners, box_from_pca, box_iou, box_volume, make_box

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from checks import check_intrinsics, check_pose, check_positive
+from checks import check_intrinsics, check_pose, check_positive, is_concrete
 
 __all__ = [
     "Cloud",
@@ -99,6 +99,11 @@ def make_cloud(
             raise ValueError(f"colors must have shape ({n}, 3), got {colors.shape}")
         if jnp.issubdtype(colors.dtype, jnp.integer):
             colors = colors.astype(points.dtype) / 255
+        elif is_concrete(colors):  # 0..255 floats would saturate every colour (and hue)
+            c = np.asarray(colors)
+            if np.any((c < 0) | (c > 1)):
+                raise ValueError(f"float colors must lie in [0, 1] (uint8 for 0..255), got "
+                                 f"values in [{np.nanmin(c)}, {np.nanmax(c)}]")
         colors = jnp.where(jnp.isfinite(colors), colors, 0).astype(points.dtype)
     return Cloud(
         points=jnp.where(ok[:, None], points, 0),
@@ -119,6 +124,10 @@ def from_organised(
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"organised points must have shape (H, W, 3), got {points.shape}")
     h, w = points.shape[:2]
+    if mask is not None and jnp.shape(mask) != (h, w):
+        raise ValueError(f"mask must have shape {(h, w)}, got {jnp.shape(mask)}")
+    if colors is not None and jnp.shape(colors) != (h, w, 3):
+        raise ValueError(f"colors must have shape {(h, w, 3)}, got {jnp.shape(colors)}")
     return make_cloud(
         points.reshape(h * w, 3),
         None if colors is None else jnp.asarray(colors).reshape(h * w, 3),
@@ -179,6 +188,8 @@ def count(cloud: Cloud) -> Int[Array, ""]:
 def select(cloud: Cloud, keep: Bool[ArrayLike, " N"]) -> Cloud:
     """The cloud with only the slots where `keep` holds left valid (layout unchanged)."""
     keep = jnp.asarray(keep, bool)
+    if keep.shape != cloud.valid.shape:
+        raise ValueError(f"keep must have the cloud's shape {cloud.valid.shape}, got {keep.shape}")
     return eqx.tree_at(lambda c: c.valid, cloud, cloud.valid & keep)
 
 

@@ -74,6 +74,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_true
 from pose.boxes import OrientedBox
 from pose.cloud import compaction_index
 
@@ -120,8 +121,16 @@ def plane_basis(up: Float[ArrayLike, " 3"]) -> tuple[Float[Array, " 3"], Float[A
 
     `e_1` is `up x a` normalised, `a` the coordinate axis least aligned with `up` (never
     parallel, so the basis is well conditioned and depends smoothly on `up` near a given one).
+    **Raises:** `ValueError` (under `jit`, when it runs) for an `up` that is zero or not finite.
     """
     up = jnp.asarray(up)
+    up = check_true(jnp.all(jnp.isfinite(up)) & (jnp.sum(up * up) > 0),
+                    "plane_basis: up must be a finite, non-zero vector", up)
+    return _plane_basis(up)
+
+
+def _plane_basis(up):
+    """`plane_basis` without its check (`gravity_boxes`: a failed plane is flagged there)."""
     a = jnp.eye(3, dtype=up.dtype)[jnp.argmin(jnp.abs(up))]
     e1 = jnp.cross(up, a)
     e1 = e1 / jnp.linalg.norm(e1)
@@ -389,7 +398,7 @@ def gravity_boxes(
     d = coefficients[3] / norm
     sigma = jnp.where(jnp.mean(cameras @ n + d) < 0, -1, 1).astype(dtype)
     up, d_up = sigma * n, sigma * d
-    e1, e2 = plane_basis(up)
+    e1, e2 = _plane_basis(up)
 
     ok = (labels >= 0) & (labels < n_labels) & jnp.all(jnp.isfinite(points), axis=1)
     seg = jnp.where(ok, labels, n_labels)

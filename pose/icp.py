@@ -26,7 +26,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from checks import check_pose, check_positive
+from checks import check_count, check_nonnegative, check_pose, check_positive
 from optional_extras import require
 from pose.neighbours import build_grid, default_table_size, nearest_in_grid
 
@@ -38,7 +38,8 @@ _METHODS = ("point_to_point", "point_to_plane")
 class ICPResult(eqx.Module):
     """**Fields:** `transformation` (`float[4, 4]`, source to target), `fitness`,
     `inlier_rmse`, `iterations` (`int32[]`), `converged` (`bool[]`: stopped by the relative
-    criteria rather than the iteration cap), `overflow` (`bool[]`: some nearest-neighbour
+    criteria rather than the iteration cap, with some correspondence: never at fitness 0),
+    `overflow` (`bool[]`: some nearest-neighbour
     query had more candidates than `max_candidates`, so a correspondence may be wrong)."""
 
     transformation: Float[Array, "4 4"]
@@ -158,7 +159,8 @@ def _icp(
         fitness=fitness,
         inlier_rmse=rmse,
         iterations=it,
-        converged=done,
+        # no correspondence at all (an empty source, a target out of reach) is not convergence
+        converged=done & (fitness > 0),
         overflow=overflow,
     )
 
@@ -193,6 +195,13 @@ def icp(
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     source = jnp.asarray(source)
     target = jnp.asarray(target, source.dtype)
+    for name, a in (("source", source), ("target", target)):
+        if a.ndim != 2 or a.shape[1] != 3:
+            raise ValueError(f"icp: {name} points must have shape (N, 3), got {a.shape}")
+    max_iterations = check_count(max_iterations, "icp: max_iterations")
+    max_candidates = check_count(max_candidates, "icp: max_candidates")
+    check_nonnegative(relative_fitness, "icp: relative_fitness")
+    check_nonnegative(relative_rmse, "icp: relative_rmse")
     if method == "point_to_plane" and target_normals is None:
         raise ValueError("point_to_plane ICP needs target_normals")
     sv = jnp.all(jnp.isfinite(source), 1) if source_valid is None else jnp.asarray(source_valid)

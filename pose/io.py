@@ -119,12 +119,19 @@ def read_pcd(path: str | Path) -> PCD:
         if (kind, size) not in _TYPES:
             raise ValueError(f"{path}: unsupported field type {kind}{size} for {name!r}")
         dtypes.append(np.dtype(_TYPES[(kind, size)]))
-    viewpoint = tuple(float(v) for v in header.get("VIEWPOINT", "0 0 0 1 0 0 0".split()))
+    try:
+        viewpoint = tuple(float(v) for v in header.get("VIEWPOINT", "0 0 0 1 0 0 0".split()))
+    except ValueError as err:
+        raise ValueError(f"{path}: malformed PCD header (VIEWPOINT: {err})") from err
+    if len(viewpoint) != 7 or not np.all(np.isfinite(viewpoint)):
+        raise ValueError(f"{path}: malformed PCD header (VIEWPOINT must be 7 finite numbers, "
+                         f"got {viewpoint})")
     fields: dict[str, np.ndarray] = {}
     if encoding == "ascii":
         try:
-            text = raw[offset:].decode("ascii")
-            table = np.loadtxt(text.splitlines(), dtype=np.float64, ndmin=2)
+            rows = [line for line in raw[offset:].decode("ascii").splitlines() if line.strip()]
+            table = (np.loadtxt(rows, dtype=np.float64, ndmin=2) if rows
+                     else np.zeros((0, sum(counts))))  # loadtxt warns on no data
         except ValueError as err:
             raise ValueError(f"{path}: unreadable ascii PCD data ({err})") from err
         if table.shape != (n, sum(counts)) and not (n == 0 and table.size == 0):
@@ -135,9 +142,19 @@ def read_pcd(path: str | Path) -> PCD:
             values = table[:, col : col + c]
             col += c
             if np.issubdtype(dt, np.integer):
+                info = np.iinfo(dt)
+                if not np.all(np.isfinite(values) & (values == np.round(values))
+                              & (values >= info.min) & (values <= info.max)):
+                    raise ValueError(f"{path}: integer field {name!r} ({dt}) holds values that "
+                                     f"are not {dt} integers (NaN, fractions or out of range)")
                 values = values.astype(np.int64).astype(dt)
             else:
-                values = values.astype(dt)
+                with np.errstate(over="ignore"):  # the overflow is reported below
+                    cast = values.astype(dt)
+                if np.any(np.isfinite(values) & ~np.isfinite(cast)):
+                    raise ValueError(f"{path}: a value of field {name!r} does not fit its type "
+                                     f"{dt} (it would read as infinite)")
+                values = cast
             fields[name] = values[:, 0] if c == 1 else values
     elif encoding == "binary":
         record = np.dtype(

@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from checks import check_true
+
 __all__ = [
     "axis_angle_error",
     "centroid_error",
@@ -38,9 +40,14 @@ def axis_angle_error(
     """Eq. 5.30: the angle between two axes (normalised first), radians.
 
     Computed as `atan2(|u x v|, u . v)`, accurate near 0 and pi with finite gradients.
+    **Raises:** `ValueError` (under `jit`, when it runs) for an axis that is zero or not finite.
     """
     u = jnp.asarray(u)
     v = jnp.asarray(u_gt, u.dtype)
+    # a zero axis has no direction: atan2(0, 0) would report a perfect 0
+    u = check_true(jnp.all(jnp.sum(u * u, -1) > 0) & jnp.all(jnp.sum(v * v, -1) > 0)
+                   & jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(v)),
+                   "axis_angle_error: an axis is zero or not finite", u)
     cross = jnp.cross(u, v)
     s = jnp.sum(cross * cross, axis=-1)
     s = jnp.where(s > 0, jnp.sqrt(jnp.where(s > 0, s, 1)), 0)

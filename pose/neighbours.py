@@ -39,6 +39,8 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from checks import check_positive, is_concrete
+
 __all__ = [
     "Grid",
     "Neighbours",
@@ -312,6 +314,16 @@ def _check_static(name: str, value: int) -> int:
     return value
 
 
+def check_radius(radius, what: str):
+    """A concrete search radius must be finite and > 0 (a ``ValueError`` naming `what`): 0 or
+    a negative one finds nothing or garbage, NaN nothing. A traced one (a caller's `jit`, as
+    System 1 and 2, whose configs check their numbers when made) is not checked, so the hot
+    programs stay as they are."""
+    if is_concrete(radius):
+        check_positive(radius, what)
+    return radius
+
+
 def _queries(points, queries, query_valid):
     queries = jnp.asarray(queries, points.dtype)
     if queries.ndim != 2 or queries.shape[1] != 3:
@@ -378,6 +390,7 @@ def _search_api(
     points, valid, radius, queries, query_valid, width, max_candidates, table_size, chunk, mode
 ):
     points = jnp.asarray(points)
+    check_radius(radius, f"{'knn' if mode == 'knn' else 'radius_neighbours'}: radius")
     if queries is not None:
         queries, query_valid = _queries(points, queries, query_valid)
     return _search(
@@ -508,6 +521,7 @@ def nearest(
     """The nearest valid point within `max_distance` of each query: `(index, distance,
     overflow)`, with `-1` / `inf` where there is none."""
     points = jnp.asarray(points)
+    check_radius(max_distance, "nearest: max_distance")
     queries, query_valid = _queries(points, queries, query_valid)
     return _nearest(
         points,

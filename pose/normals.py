@@ -37,6 +37,7 @@ from pose.neighbours import (
     _candidates,
     _check_static,
     build_grid,
+    check_radius,
     default_chunk,
     default_table_size,
     knn,
@@ -181,7 +182,7 @@ def estimate_normals(
     **Returns:** `Normals`.
     """
     vp = jnp.asarray(viewpoint, cloud.points.dtype)
-    r = jnp.asarray(radius, cloud.points.dtype)
+    r = jnp.asarray(check_radius(radius, "estimate_normals: radius"), cloud.points.dtype)
     mc = _check_static("max_candidates", max_candidates)
     ts = (
         default_table_size(cloud.capacity)

@@ -41,6 +41,7 @@ import numba as nb
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_nonnegative, is_concrete
 from pose._components import min_ancestor
 
 __all__ = ["Segments", "agreement", "region_growing", "region_growing_reference"]
@@ -268,6 +269,21 @@ def region_growing(
     if neighbours.ndim != 2:
         raise ValueError(f"neighbours must have shape (N, K), got {neighbours.shape}")
     n = neighbours.shape[0]
+    # concrete options and lists are checked (inside a caller's `jit`, as System 1's, whose
+    # config checks its numbers when made, they are not: the hot program stays as it is)
+    if is_concrete(neighbours):
+        nb = np.asarray(neighbours)
+        if nb.size and (nb.min() < -1 or nb.max() >= n):
+            raise ValueError(f"region_growing: neighbours must index the {n} points (or be -1 "
+                             f"for unused), got values in [{nb.min()}, {nb.max()}]")
+    if is_concrete(smoothness) and not 0 <= float(smoothness) <= np.pi:  # NaN fails too
+        raise ValueError(f"region_growing: smoothness must be an angle in [0, pi], got "
+                         f"{smoothness}")
+    if is_concrete(curvature_threshold):
+        check_nonnegative(curvature_threshold, "region_growing: curvature_threshold")
+    if np.shape(normals) != (n, 3) or np.shape(curvature) != (n,):
+        raise ValueError(f"normals and curvature must have shapes ({n}, 3) and ({n},), got "
+                         f"{np.shape(normals)} and {np.shape(curvature)}")
     valid = jnp.ones((n,), bool) if valid is None else jnp.asarray(valid, bool)
     normals = jnp.asarray(normals)
     valid = valid & jnp.all(jnp.isfinite(normals), axis=1) & jnp.isfinite(jnp.asarray(curvature))

@@ -18,7 +18,8 @@ diagonal and the others from the off-diagonal sums, so it is accurate for every 
 Eq. 5.27 divides by `q_w`, which vanishes for rotations by pi: it fails there.
 
 Masked results: a zero quaternion or a zero weight leaves that input out; with no input left
-the mean is the identity.
+a concrete call is a `ValueError` (a mean of nothing has no value), and under `jit` (where a
+batch must go on) the mean is the identity. Weights must be finite, `>= 0` and one per input.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from checks import is_concrete
+from checks import is_concrete, rigid_tolerance
 
 __all__ = [
     "chordal_l2_mean",
@@ -134,8 +135,9 @@ def quaternion_to_matrix(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3 3"]:
 
 def matrix_to_quaternion(R: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 4"]:
     """Unit quaternion (`w >= 0`) of a rotation matrix, accurate for every rotation (Shepperd).
-    **Raises:** `ValueError` (also under `jit`) for a non-finite matrix or one with ``det <= 0``
-    (a reflection is not a rotation and has no quaternion).
+    **Raises:** `ValueError` (also under `jit`) for a non-finite matrix, one with ``det <= 0``
+    (a reflection is not a rotation and has no quaternion) or one that is not orthonormal
+    (``|R^T R - I| > 1e-3``: scaled or sheared).
 
     Of the four candidates `4 w^2 = 1 + tr R`, `4 x^2 = 1 + 2 R_00 - tr R`, ... the largest is
     taken from the diagonal and the other three from sums and differences of the off-diagonal
@@ -144,8 +146,14 @@ def matrix_to_quaternion(R: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 4"]:
     R = jnp.asarray(R)
     if R.shape[-2:] != (3, 3):
         raise ValueError(f"matrix_to_quaternion needs (..., 3, 3) matrices, got {R.shape}")
-    bad = ~jnp.all(jnp.isfinite(R)) | jnp.any(jnp.linalg.det(R) <= 0)
-    message = "matrix_to_quaternion: a matrix is not finite or not a rotation (det <= 0)"
+    # a scaled or sheared matrix has no quaternion either: Shepperd's formulas would return
+    # one for its (arbitrary) nearest reading without a word
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
+    ortho = jnp.max(jnp.abs(jnp.swapaxes(R, -1, -2) @ R - eye), axis=(-2, -1))
+    tol = rigid_tolerance(np.float32)  # 1e-3 whatever the dtype: rounding, not scaling
+    bad = ~jnp.all(jnp.isfinite(R)) | jnp.any(jnp.linalg.det(R) <= 0) | jnp.any(ortho > tol)
+    message = ("matrix_to_quaternion: a matrix is not finite or not a rotation (det <= 0, or "
+               f"|R^T R - I| > {tol:g})")
     if is_concrete(R):
         if bool(bad):
             raise ValueError(message)
@@ -178,6 +186,9 @@ def _weights(q, weights):
     q = jnp.where(finite[:, None], q, 0)
     norm = _safe_norm(q)
     w = jnp.ones(q.shape[:1], q.dtype) if weights is None else jnp.asarray(weights, q.dtype)
+    if w.shape != q.shape[:1]:
+        raise ValueError(f"rotation averaging: weights must have shape {q.shape[:1]} (one per "
+                         f"quaternion), got {w.shape}")
     message = "rotation averaging: weights must be finite and >= 0"
     if is_concrete(w):
         if not np.all(np.asarray(w) >= 0) or not np.all(np.isfinite(np.asarray(w))):
@@ -188,16 +199,35 @@ def _weights(q, weights):
     return q / jnp.where(norm > 0, norm, 1)[:, None], w
 
 
+def _require_weight(w) -> None:
+    """A concrete mean of nothing is an error (under `jit` the identity stands for it)."""
+    if is_concrete(w) and not np.any(np.asarray(w) > 0):
+        raise ValueError("rotation averaging: no input has a positive weight (all weights 0, "
+                         "or every quaternion zero or not finite): a mean of nothing")
+
+
 def chordal_l2_mean(
     q: Float[ArrayLike, "T 4"], weights: Float[ArrayLike, " T"] | None = None
 ) -> Float[Array, " 4"]:
     """Weighted chordal L2 mean: top eigenvector of `sum_t w_t q_t q_t^T` (eq. 5.28), `w >= 0`.
 
     **Arguments:** `q` (`float[T, 4]` quaternions, any signs and norms), `weights` (optional
-    `float[T]`, non-negative). **Returns:** `float[4]` unit quaternion (identity when no input
-    has positive weight).
+    `float[T]`, non-negative). **Returns:** `float[4]` unit quaternion. When no input has a
+    positive weight: a `ValueError` for concrete inputs, the identity under `jit`.
     """
     q, w = _weights(q, weights)
+    _require_weight(w)
+    return _chordal(q, w)
+
+
+def masked_chordal_l2_mean(q, weights) -> Float[Array, " 4"]:
+    """`chordal_l2_mean` that gives the identity when no input has a positive weight, eagerly
+    too (for callers that flag that case themselves, as `pose.system1.average_poses` does
+    with `found`)."""
+    return _chordal(*_weights(q, weights))
+
+
+def _chordal(q, w):
     A = jnp.einsum("t,ti,tj->ij", w, q, q)
     _, vecs = jnp.linalg.eigh(A)
     mean = canonical(vecs[:, -1])
@@ -221,7 +251,7 @@ def _tangent_update(q0, q, w, v, kind: str):
 
 @functools.partial(jax.jit, static_argnames=("kind", "max_steps"))
 def _geodesic_mean(q, w, rtol, atol, kind: str, max_steps: int):
-    q0 = chordal_l2_mean(q, w)
+    q0 = _chordal(q, w)
     solver = optx.FixedPointIteration(rtol=rtol, atol=atol)
     sol = optx.fixed_point(
         lambda v, args: _tangent_update(q0, q, w, v, kind),
@@ -252,6 +282,7 @@ def geodesic_l2_mean(
 ) -> Float[Array, " 4"]:
     """The (weighted) Karcher mean on SO(3), from the chordal mean (module docstring)."""
     q, w = _weights(q, weights)
+    _require_weight(w)
     return _solve_in_default_float(q, w, rtol, atol, "l2", int(max_steps))
 
 
@@ -265,6 +296,7 @@ def geodesic_l1_mean(
 ) -> Float[Array, " 4"]:
     """The (weighted) geodesic median on SO(3) by Weiszfeld's iteration (module docstring)."""
     q, w = _weights(q, weights)
+    _require_weight(w)
     return _solve_in_default_float(q, w, rtol, atol, "l1", int(max_steps))
 
 

@@ -55,13 +55,18 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from checks import check_count, check_options, check_pose, is_concrete
 from pose.cloud import Cloud
 from pose.filters import hue_filter, pass_through
 from pose.neighbours import knn, radius_neighbours
 from pose.normals import Normals, estimate_normals
 from pose.pca import PCAFrame, orient_towards, pca_per_label
 from pose.region_growing import Segments, region_growing
-from pose.rotation_averaging import chordal_l2_mean, matrix_to_quaternion, quaternion_to_matrix
+from pose.rotation_averaging import (
+    masked_chordal_l2_mean,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+)
 from pose.voxel import voxel_downsample
 
 __all__ = [
@@ -145,6 +150,45 @@ class System1Config(eqx.Module):
     max_candidates: int = eqx.field(static=True, default=256)
     refine_rounds: int = eqx.field(static=True, default=2)
     split_bent: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        # concrete numbers are checked when the config is made (traced ones, a config built
+        # under `jit`, are not): System 1's compiled program then needs no checks of its own
+        for name, allowed in (("neighbours", ("knn", "radius")), ("extents", ("box", "symmetric")),
+                              ("partial_faces", ("reject", "visibility")),
+                              ("score_range", ("unit", "signed"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"System1Config.{name} must be one of {allowed}, got "
+                                 f"{getattr(self, name)!r}")
+        positive = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        nonneg = (lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+        share = (lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+        hue = (lambda v: (v >= 0) & (v <= 360), "a hue in [0, 360] degrees")
+        check_options(
+            "System1Config", leaf=(self.leaf, *positive), z_limit=(self.z_limit, *positive),
+            normal_radius=(self.normal_radius, *positive),
+            neighbour_radius=(self.neighbour_radius, *positive),
+            smoothness=(self.smoothness, lambda v: (v >= 0) & (v <= np.pi), "in [0, pi]"),
+            curvature_threshold=(self.curvature_threshold, *nonneg),
+            hue_low=(self.hue_low, *hue), hue_high=(self.hue_high, *hue),
+            min_saturation=(self.min_saturation, *share), min_value=(self.min_value, *share),
+            dims=(self.dims, lambda v: (np.shape(v) == (3,)) & np.all(np.isfinite(v) & (v > 0)),
+                  "3 finite lengths > 0"),
+            rect_tolerance=(self.rect_tolerance, *nonneg), d_scale=(self.d_scale, *positive),
+            a_scale=(self.a_scale, *positive), n_scale=(self.n_scale, *positive),
+            visibility_margin=(self.visibility_margin, *nonneg),
+            max_seen_through=(self.max_seen_through, *share),
+            refine_distance=(self.refine_distance, *nonneg), box_trim=(self.box_trim, *nonneg),
+            max_plane_rms=(self.max_plane_rms, *positive),
+        )
+        if all(is_concrete(v) for v in jax.tree.leaves(self.T_base_cam)):
+            check_pose(np.asarray(self.T_base_cam, np.float64), np.float64,
+                       what="System1Config.T_base_cam", convert=False)
+        for name in ("n_neighbours", "box_angles", "min_segment_size", "capacity",
+                     "max_segments", "max_iterations", "max_candidates"):
+            check_count(getattr(self, name), f"System1Config.{name}")
+        for name in ("max_partial", "refine_rounds"):
+            check_count(getattr(self, name), f"System1Config.{name}", 0)
 
 
 class Surfaces(eqx.Module):
@@ -738,6 +782,8 @@ def average_poses(poses: FramePose, *, gate: float = 0.1) -> FramePose:
     (eqs. 5.25-5.28). With no frame found, `found` is false. `degraded` is true when any
     frame was (a degraded frame that found nothing may have missed the surface).
     """
+    if is_concrete(gate) and not float(gate) >= 0:  # NaN fails too
+        raise ValueError(f"average_poses: gate must be >= 0 (metres), got {gate}")
     found = poses.found
     c = poses.face_centre
     d2 = jnp.sum((c[:, None, :] - c[None, :, :]) ** 2, axis=-1)
@@ -753,7 +799,7 @@ def average_poses(poses: FramePose, *, gate: float = 0.1) -> FramePose:
         return jnp.sum(w.reshape((-1,) + (1,) * (x.ndim - 1)) * x, axis=0) / safe
 
     aligned = jax.vmap(_half_turn_aligned, in_axes=(0, None))(poses.rotation, poses.rotation[ref])
-    q = chordal_l2_mean(matrix_to_quaternion(aligned), w)
+    q = masked_chordal_l2_mean(matrix_to_quaternion(aligned), w)
     R = quaternion_to_matrix(q)
     return FramePose(
         centroid=mean(poses.centroid),

@@ -43,6 +43,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
+from checks import check_count, check_options, is_concrete
 from pose.boxes import OrientedBox, box_corners
 from pose.cloud import Cloud, compaction_index, concatenate, select, transform
 from pose.clustering import Clusters, euclidean_clusters
@@ -113,6 +114,29 @@ class System2Config(eqx.Module):
     footprint_slots: int | None = eqx.field(static=True, default=512)
 
     def __check_init__(self):
+        # concrete numbers are checked when the config is made (traced ones are not), so the
+        # compiled program needs no checks of its own
+        positive = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        check_options(
+            "System2Config", leaf=(self.leaf, *positive),
+            max_distance=(self.max_distance, *positive),
+            ransac_threshold=(self.ransac_threshold, *positive),
+            cluster_tolerance=(self.cluster_tolerance, *positive),
+            probability=(self.probability, lambda v: (v > 0) & (v < 1), "in (0, 1)"),
+            min_cluster_size=(self.min_cluster_size, lambda v: v >= 1, ">= 1"),
+            face_bandwidth=(self.face_bandwidth, *positive),
+            footprint_min_height=(self.footprint_min_height, np.isfinite, "finite"),
+        )
+        if all(is_concrete(v) for v in (self.min_cluster_size, self.max_cluster_size)) and (
+                self.max_cluster_size < self.min_cluster_size):
+            raise ValueError(f"System2Config.max_cluster_size must be >= min_cluster_size, got "
+                             f"{self.max_cluster_size} and {self.min_cluster_size}")
+        for name in ("ransac_iterations", "max_clusters", "capacity", "max_neighbours",
+                     "max_candidates"):
+            check_count(getattr(self, name), f"System2Config.{name}")
+        for name in ("cluster_slots", "footprint_slots"):
+            if getattr(self, name) is not None:
+                check_count(getattr(self, name), f"System2Config.{name}")
         if self.box not in ("gravity", "pca"):
             raise ValueError(f"box must be 'gravity' or 'pca', got {self.box!r}")
         if self.faces not in ("mode", "extreme"):

@@ -299,7 +299,8 @@ def voxel_downsample(
         raise ValueError(f"capacity must be >= 1, got {capacity}")
     if min_points < 1:
         raise ValueError(f"min_points must be >= 1, got {min_points}")
-    if not isinstance(leaf, jax.core.Tracer) and not np.all(np.asarray(leaf) > 0):  # NaN too
-        raise ValueError(f"leaf must be positive, got {leaf}")
+    if not isinstance(leaf, jax.core.Tracer) and not np.all(
+            (np.asarray(leaf) > 0) & np.isfinite(np.asarray(leaf))):  # NaN too; inf: one voxel
+        raise ValueError(f"leaf must be positive and finite, got {leaf}")
     return clear_errors(_voxel_downsample)(cloud, jnp.asarray(leaf), capacity, grid,
                                            int(min_points))

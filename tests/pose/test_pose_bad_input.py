@@ -11,23 +11,33 @@ import numpy as np
 import pytest
 
 from pose import (
+    axis_angle_error,
     chordal_l2_mean,
     distance_filter,
     estimate_normals,
     euclidean_clusters,
     from_depth,
+    from_organised,
     hue_filter,
     icp,
+    knn,
     make_box,
     make_cloud,
     matrix_to_quaternion,
+    nearest,
     pass_through,
     pca,
+    plane_basis,
+    radius_neighbours,
     ransac_plane,
     read_pcd,
+    region_growing,
+    select,
     transform,
     voxel_downsample,
 )
+from pose.system1 import System1Config, average_poses
+from pose.system2 import System2Config
 
 RNG = np.random.default_rng(0)
 P = RNG.normal(size=(200, 3)).astype(np.float32)
@@ -147,6 +157,90 @@ ERRORS = [
 ]
 
 
+def _poses(n=2):
+    from pose.system1 import FramePose
+
+    return FramePose(centroid=jnp.zeros((n, 3)), face_centre=jnp.zeros((n, 3)),
+                     rotation=jnp.broadcast_to(jnp.eye(3), (n, 3, 3)),
+                     quaternion=jnp.tile(jnp.asarray([1.0, 0, 0, 0]), (n, 1)),
+                     object_centre=jnp.zeros((n, 3)), width=jnp.ones(n), height=jnp.ones(n),
+                     score=jnp.ones(n), index=jnp.zeros(n, int), found=jnp.ones(n, bool),
+                     degraded=jnp.zeros(n, bool))
+
+
+SHEAR = np.eye(3)
+SHEAR[0, 1] = 0.5
+NB = np.array([[0, 1], [1, 9], [2, 3], [3, 2]], np.int32)
+UP = np.tile([0.0, 0, 1], (4, 1))
+
+
+def _ascii(n, rows: bytes, fields="x y z", size="4 4 4", types="F F F", count="1 1 1",
+           viewpoint="0 0 0 1 0 0 0"):
+    return (f"VERSION .7\nFIELDS {fields}\nSIZE {size}\nTYPE {types}\nCOUNT {count}\n"
+            f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT {viewpoint}\nPOINTS {n}\nDATA ascii\n").encode() + rows
+
+
+# found by the fresh probes of issue 27 (.devout/probes27.py): each was silent or obscure
+ERRORS += [
+    ("radius search radius 0", lambda t: radius_neighbours(P, np.ones(200, bool), 0.0),
+     ValueError, "radius_neighbours: radius must be finite and > 0"),
+    ("radius search radius < 0", lambda t: radius_neighbours(P, np.ones(200, bool), -0.5),
+     ValueError, "radius_neighbours: radius must be finite and > 0"),
+    ("knn radius NaN", lambda t: knn(P, np.ones(200, bool), 5, float("nan")),
+     ValueError, "knn: radius must be finite and > 0"),
+    ("nearest max_distance < 0", lambda t: nearest(P, np.ones(200, bool), P[:5], -1.0),
+     ValueError, "nearest: max_distance must be finite and > 0"),
+    ("normals radius < 0", lambda t: estimate_normals(CLOUD, -0.3),
+     ValueError, "estimate_normals: radius must be finite and > 0"),
+    ("matrix_to_quaternion of 2 I", lambda t: matrix_to_quaternion(2 * np.eye(3)),
+     ValueError, "|R^T R - I| > 0.001"),
+    ("matrix_to_quaternion of a shear", lambda t: matrix_to_quaternion(SHEAR),
+     ValueError, "|R^T R - I| > 0.001"),
+    ("select keep of another length", lambda t: select(CLOUD, np.ones(5, bool)),
+     ValueError, "keep must have the cloud's shape"),
+    ("make_cloud float colours 0..255", lambda t: make_cloud(P, colors=np.full((200, 3), 200.0)),
+     ValueError, "float colors must lie in [0, 1]"),
+    ("from_organised mask of another shape",
+     lambda t: from_organised(np.zeros((4, 5, 3)), mask=np.ones((5, 4), bool)),
+     ValueError, "mask must have shape (4, 5)"),
+    ("icp max_iterations 0", lambda t: icp(P, P, max_distance=0.1, max_iterations=0),
+     ValueError, "icp: max_iterations must be an integer >= 1"),
+    ("icp of 2-D points", lambda t: icp(np.zeros((10, 2)), np.zeros((10, 2)), max_distance=0.1),
+     ValueError, "icp: source points must have shape (N, 3)"),
+    ("voxel leaf inf", lambda t: voxel_downsample(CLOUD, float("inf")),
+     ValueError, "leaf must be positive and finite"),
+    ("rotation mean weights of another length",
+     lambda t: chordal_l2_mean(QS, jnp.ones(3)), ValueError, "weights must have shape (2,)"),
+    ("rotation mean of nothing", lambda t: chordal_l2_mean(QS, jnp.zeros(2)),
+     ValueError, "no input has a positive weight"),
+    ("region growing smoothness < 0",
+     lambda t: region_growing(NB % 4, UP, np.zeros(4), smoothness=-0.5),
+     ValueError, "smoothness must be an angle in [0, pi]"),
+    ("region growing neighbour index past N", lambda t: region_growing(NB, UP, np.zeros(4)),
+     ValueError, "neighbours must index the 4 points"),
+    ("System 1 leaf 0", lambda t: System1Config(leaf=0.0),
+     ValueError, "System1Config.leaf must be finite and > 0"),
+    ("System 1 neighbours unknown", lambda t: System1Config(neighbours="magic"),
+     ValueError, "System1Config.neighbours must be one of"),
+    ("System 2 leaf < 0", lambda t: System2Config(leaf=-0.01),
+     ValueError, "System2Config.leaf must be finite and > 0"),
+    ("average_poses gate < 0", lambda t: average_poses(_poses(), gate=-0.1),
+     ValueError, "gate must be >= 0"),
+    ("PCD VIEWPOINT not numbers",
+     lambda t: read_pcd(_pcd(t, _ascii(1, b"0 0 1\n", viewpoint="a b c d e f g"))),
+     ValueError, "malformed PCD header (VIEWPOINT"),
+    ("PCD integer field holding NaN", lambda t: read_pcd(_pcd(t, _ascii(
+        2, b"0 0 1 nan\n0 0 1 3\n", fields="x y z label", size="4 4 4 4", types="F F F U",
+        count="1 1 1 1"))), ValueError, "integer field 'label'"),
+    ("PCD value past float32", lambda t: read_pcd(_pcd(t, _ascii(1, b"0 0 1e60\n"))),
+     ValueError, "does not fit its type float32"),
+    ("axis error of a zero axis", lambda t: axis_angle_error(np.zeros(3), np.array([0.0, 0, 1])),
+     ValueError, "axis_angle_error: an axis is zero or not finite"),
+    ("plane basis of a zero normal", lambda t: plane_basis(np.zeros(3)),
+     ValueError, "plane_basis: up must be a finite, non-zero vector"),
+]
+
+
 @pytest.mark.parametrize("call, kind, text", [c[1:] for c in ERRORS], ids=[c[0] for c in ERRORS])
 def test_bad_input_raises_a_clear_error(call, kind, text, tmp_path):
     with pytest.raises(kind) as err:
@@ -203,3 +297,20 @@ def test_masked_and_flagged_results():
     # a NaN quaternion gets weight 0 in the mean
     mean = chordal_l2_mean(jnp.asarray([[np.nan, 0, 0, 0], [0.0, 1.0, 0, 0]]))
     np.testing.assert_allclose(np.abs(np.asarray(mean)), [0, 1, 0, 0], atol=1e-6)
+
+
+def test_flagged_results_of_the_probes():
+    # ICP with no correspondence at all has not converged (fitness 0)
+    r = icp(P, P, max_distance=0.1, source_valid=np.zeros(200, bool))
+    assert float(r.fitness) == 0 and not bool(r.converged)
+    assert bool(icp(P, P, max_distance=0.1).converged)  # with them it has
+    # a PCD of 0 points is an empty cloud, not an index error
+    empty = read_pcd_bytes(_ascii(0, b""))
+    assert empty.fields["x"].shape == (0,) and empty.fields["z"].dtype == np.float32
+
+
+def read_pcd_bytes(data: bytes):
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        return read_pcd(_pcd(tmp, data))

@@ -125,8 +125,15 @@ def test_masked_inputs_and_bad_method(x64):
     with_zero = np.vstack([q, np.zeros(4), np.full(4, np.nan)])
     a = chordal_l2_mean(with_zero)
     assert float(rotation_angle(a, chordal_l2_mean(q))) < 1e-10
-    np.testing.assert_allclose(np.asarray(chordal_l2_mean(np.zeros((3, 4)))), [1, 0, 0, 0])
-    np.testing.assert_allclose(np.asarray(geodesic_l2_mean(q, np.zeros(5))), [1, 0, 0, 0])
+    # a mean of nothing: an error eagerly, the identity under jit (a batch goes on)
+    with pytest.raises(ValueError, match="no input has a positive weight"):
+        chordal_l2_mean(np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="no input has a positive weight"):
+        geodesic_l2_mean(q, np.zeros(5))
+    np.testing.assert_allclose(np.asarray(jax.jit(chordal_l2_mean)(np.zeros((3, 4)))),
+                               [1, 0, 0, 0])
+    np.testing.assert_allclose(np.asarray(jax.jit(geodesic_l2_mean)(q, np.zeros(5))),
+                               [1, 0, 0, 0])
     with pytest.raises(ValueError, match="method"):
         mean_rotation(q, method="median")
     with pytest.raises(ValueError, match="shape"):
