@@ -73,7 +73,8 @@ class BoxAnnotations(NamedTuple):
         """Checked annotations; class ids default to 0, scores to 1.
 
         **Raises:** `ValueError` for corners not of shape (N, 8, 3) or not finite, mismatched
-        lengths, scores not finite, or an unknown frame.
+        lengths, scores not finite, class ids that are not 16-bit integers, a `seq` that does
+        not fit 32 bits, or an unknown frame.
         """
         corners = np.asarray(corners, np.float32)
         if corners.ndim != 3 or corners.shape[1:] != (8, 3):
@@ -84,6 +85,9 @@ class BoxAnnotations(NamedTuple):
         if n > 65535:
             raise ValueError(f"at most 65535 boxes per message, got {n}")
         class_id = np.zeros(n, np.uint16) if class_id is None else np.asarray(class_id)
+        if class_id.dtype.kind == "f" and not np.all(np.isfinite(class_id)
+                                                     & (class_id == np.round(class_id))):
+            raise ValueError(f"class ids must be integers, got {class_id}")
         score = np.ones(n, np.float32) if score is None else np.asarray(score, np.float32)
         if class_id.shape != (n,) or score.shape != (n,):
             raise ValueError(f"class_id and score need shape ({n},), got {class_id.shape} and "
@@ -94,6 +98,8 @@ class BoxAnnotations(NamedTuple):
             raise ValueError("class ids must fit an unsigned 16-bit integer")
         if frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+        if not 0 <= int(seq) < 2**32:
+            raise ValueError(f"seq must fit an unsigned 32-bit integer, got {seq}")
         return cls(corners, class_id.astype(np.uint16), score, frame, int(seq))
 
     @property
@@ -175,6 +181,8 @@ def points_in_box(points, corners, *, tol: float = 1e-6):
     origin = corners[0]
     axes = np.stack([corners[1] - origin, corners[2] - origin, corners[4] - origin])
     lengths = np.linalg.norm(axes, axis=1)
+    if not np.all(lengths > 0):  # a flat or collapsed box: no axes to measure along
+        raise ValueError(f"points_in_box: a degenerate box (edge lengths {lengths.tolist()})")
     local = (points - origin) @ (axes / lengths[:, None]).T
     return np.all((local >= -tol) & (local <= lengths + tol), axis=1)
 

@@ -88,7 +88,7 @@ class RGBDCamera(eqx.Module):
         T_world_depth = check_transform(
             np.eye(4) if T_world_depth is None else T_world_depth, "T_world_depth"
         )
-        if not (np.isfinite(depth_scale) and depth_scale > 0):
+        if not (np.ndim(depth_scale) == 0 and np.isfinite(depth_scale) and depth_scale > 0):
             raise ValueError(f"depth_scale must be a positive number, got {depth_scale!r}")
         return cls(
             jnp.asarray(K_depth),

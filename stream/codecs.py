@@ -123,8 +123,11 @@ def depth_from_metres(depth_m, depth_scale: float = 1000.0) -> np.ndarray:
     depth becomes 0 (no return).
 
     **Raises:** `ValueError` if a finite depth exceeds ``65535 / depth_scale`` metres (it would
-    wrap), rather than silently clipping it.
+    wrap), rather than silently clipping it, or for a `depth_scale` that is not finite and > 0.
     """
+    if not (np.ndim(depth_scale) == 0 and np.isfinite(depth_scale) and depth_scale > 0):
+        # 0 would zero every pixel, a negative scale wrap to 65536 - d: no error otherwise
+        raise ValueError(f"depth_scale must be a finite number > 0, got {depth_scale!r}")
     z = np.asarray(depth_m, dtype=np.float64)
     valid = np.isfinite(z) & (z > 0)
     units = np.where(valid, np.rint(np.where(valid, z, 0.0) * depth_scale), 0.0)

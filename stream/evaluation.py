@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from checks import check_count, check_nonnegative
 from stream.camera import RGBDCamera
 from stream.reconstruction import reconstruct, subsample
 
@@ -53,7 +54,10 @@ def depth_error(
     camera: RGBDCamera, sent, decoded, *, every: int = 1, threshold_m: float = 0.01
 ) -> DepthError:
     """Compare the clouds of two depth images (`camera.depth_scale` units) on the lattice of
-    `every` (1: all pixels)."""
+    `every` (1: all pixels). **Raises:** `ValueError` for an `every` that is not an integer
+    >= 1 or a `threshold_m` that is not finite and >= 0."""
+    every = check_count(every, "depth_error: every")
+    check_nonnegative(threshold_m, "depth_error: threshold_m")
     clouds = [reconstruct(camera, np.asarray(d), None) for d in (sent, decoded)]
     if every > 1:
         clouds = [subsample(c, every=every) for c in clouds]
@@ -82,5 +86,7 @@ def psnr(reference, decoded) -> float:
             decoded.dtype != np.uint8):
         raise ValueError(f"psnr needs two uint8 images of one shape, got {reference.dtype} "
                          f"{reference.shape} and {decoded.dtype} {decoded.shape}")
+    if reference.size == 0:  # the mean of nothing: NaN dB
+        raise ValueError(f"psnr of empty images (shape {reference.shape})")
     mse = np.mean((np.asarray(decoded, np.float64) - np.asarray(reference, np.float64)) ** 2)
     return float("inf") if mse == 0 else float(10 * np.log10(255.0**2 / mse))

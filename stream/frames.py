@@ -36,16 +36,24 @@ class RGBDFrame(NamedTuple):
     name: str = ""
 
 
+def _read_image(path: Path, mode: str | None) -> np.ndarray:
+    """The pixels of an image file; a `ValueError` naming the file when PIL cannot read it (a
+    bad header, truncated data)."""
+    try:
+        with Image.open(path) as image:
+            return np.asarray(image if mode is None else image.convert(mode))
+    except (OSError, ValueError, SyntaxError) as err:  # PIL's errors for bad headers, data
+        raise ValueError(f"{path}: unreadable image ({type(err).__name__}: {err})") from err
+
+
 def load_tum_frame(colour_path, depth_path, *, depth_scale: float = 5000.0) -> RGBDFrame:
     """A TUM RGB-D frame (registered colour and depth PNGs, 640 x 480)."""
     colour_path, depth_path = Path(colour_path), Path(depth_path)
     for path in (colour_path, depth_path):
         if not path.exists():
             raise FileNotFoundError(f"RGB-D image not found: {path}")
-    with Image.open(depth_path) as image:
-        depth = np.asarray(image)
-    with Image.open(colour_path) as image:
-        colour = np.asarray(image.convert("RGB"))
+    depth = _read_image(depth_path, None)
+    colour = _read_image(colour_path, "RGB")
     if depth.dtype != np.uint16 or depth.ndim != 2:
         raise ValueError(f"{depth_path} is not a 16-bit single-channel PNG ({depth.dtype})")
     camera = primesense_camera(depth_scale)

@@ -64,6 +64,8 @@ def pack_selection(sel: Selection) -> bytes:
     centre = np.asarray(sel.centre, np.float64).reshape(3)
     if not np.all(np.isfinite(centre)):
         raise ValueError(f"a selection's centre must be finite, got {centre}")
+    if not np.isfinite(sel.score):
+        raise ValueError(f"a selection's score must be finite, got {sel.score}")
     for name, value, bits in (("seq", sel.seq, 32), ("box", sel.box, 16),
                               ("class_id", sel.class_id, 16), ("time_ns", sel.time_ns, 64)):
         if not 0 <= int(value) < 1 << bits:

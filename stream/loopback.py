@@ -38,6 +38,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from checks import check_count
 from stream.codecs import ColourCodec, DepthCodec, JpegColour, SplitJpeg
 from stream.frames import RGBDFrame
 from stream.link import recv_exact
@@ -111,7 +112,12 @@ def parse_codec(text: str, kind: str) -> DepthCodec | ColourCodec:
     for codec_id, cls in table.items():
         if cls.name == name:
             default = {"jpeg-split": 100, "jpeg": 100, "png16": 1}.get(name, 0)
-            return codec_from_id(kind, codec_id, int(param) if param else default)
+            try:
+                value = int(param) if param else default
+            except ValueError:
+                raise ValueError(f"{kind} codec {text!r}: the parameter after {name}: must be "
+                                 f"an integer, got {param!r}") from None
+            return codec_from_id(kind, codec_id, value)
     raise ValueError(f"unknown {kind} codec {name!r}; known: {[c.name for c in table.values()]}")
 
 
@@ -157,6 +163,7 @@ def run_loopback(
     if n_frames < 1 or timeout_s <= 0 or drain_s < 0 or (fps is not None and fps <= 0):
         raise ValueError(f"need n_frames >= 1, timeout_s > 0, drain_s >= 0, fps > 0 or None; "
                          f"got {n_frames}, {timeout_s}, {drain_s}, {fps}")
+    every = check_count(every, "run_loopback: every")
     from stream.codecs import NoColour
 
     with_colour = not isinstance(colour_codec, NoColour)

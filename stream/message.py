@@ -238,6 +238,12 @@ def encode_frame(
     sequence number, camera id or time that does not fit its field.
     """
     _check_stamps(seq, camera_id, capture_ns, send_ns)
+    if not isinstance(depth_codec, DepthCodec):
+        raise ValueError(f"depth_codec must be a depth codec (SplitJpeg, Png16, Rvl, RawDepth), "
+                         f"got {type(depth_codec).__name__}")
+    if not isinstance(colour_codec, ColourCodec):
+        raise ValueError(f"colour_codec must be a colour codec (JpegColour, RawColour, "
+                         f"NoColour), got {type(colour_codec).__name__}")
     depth = np.asarray(depth)
     if depth.shape != tuple(camera.depth_shape):
         raise ValueError(f"depth shape {depth.shape} is not the camera's {camera.depth_shape}")

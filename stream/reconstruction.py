@@ -37,6 +37,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, UInt8
 
 from checks import (
+    check_count,
     check_intrinsics,
     check_pose,
     check_positive,
@@ -207,6 +208,9 @@ def register_colour(
     **Raises:** `ValueError` for a colour image that is not `(H, W, 3)` uint8, `K_colour` as
     `depth_to_points`' `K`, a `T_colour_depth` that is not finite and rigid.
     """
+    if jnp.shape(valid) != jnp.shape(points)[:-1]:
+        raise ValueError(f"valid must have the points' shape {jnp.shape(points)[:-1]}, got "
+                         f"{jnp.shape(valid)}")
     traced = _traced(K_colour, T_colour_depth)
     if not traced:
         check_intrinsics(K_colour, np.float64, what="K_colour", convert=False)
@@ -348,6 +352,10 @@ def fuse_clouds(*clouds: ColouredCloud) -> ColouredCloud:
     per camera)."""
     if not clouds:
         raise ValueError("fuse_clouds needs at least one cloud")
+    for i, c in enumerate(clouds):
+        if not isinstance(c, ColouredCloud):
+            raise ValueError(f"fuse_clouds takes ColouredCloud arguments; argument {i} is a "
+                             f"{type(c).__name__}")
     flat = [c.flatten() for c in clouds]
     return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *flat)
 
@@ -377,5 +385,9 @@ def subsample(cloud: ColouredCloud, *, every: int) -> ColouredCloud:
     (``every=1``: all of it); `every_for_share` turns 50 % into 2."""
     if cloud.valid.ndim != 2:
         raise ValueError(f"subsample needs an organised (H, W) cloud, got {cloud.valid.shape}")
-    index = jnp.asarray(lattice_indices(tuple(cloud.valid.shape), int(every)))
+    try:
+        every = check_count(every, "every")  # 2.5 would silently be 2
+    except ValueError:
+        raise ValueError(f"subsample: every must be a positive integer, got {every!r}") from None
+    index = jnp.asarray(lattice_indices(tuple(cloud.valid.shape), every))
     return jax.tree.map(lambda x: x[index], cloud.flatten())

@@ -212,6 +212,71 @@ ERRORS = [
 ]
 
 
+def _tum(tmp, depth_bytes=None, depth=None):
+    from PIL import Image
+
+    Image.fromarray(COLOUR).save(Path(tmp) / "c.png")
+    Image.fromarray(DEPTH if depth is None else depth).save(Path(tmp) / "d.png")
+    if depth_bytes is not None:
+        (Path(tmp) / "d.png").write_bytes(depth_bytes(Path(tmp) / "d.png"))
+    return load_tum_frame(Path(tmp) / "c.png", Path(tmp) / "d.png")
+
+
+def _half(path: Path) -> bytes:
+    data = path.read_bytes()
+    return data[: len(data) // 2]
+
+
+# found by the fresh probes of issue 27 (.devout/probes27.py): each was silent or obscure
+ERRORS += [
+    ("metres to units, scale < 0", lambda t: stream.depth_from_metres(np.ones((2, 2)), -1000.0),
+     ValueError, "depth_scale must be a finite number > 0"),
+    ("metres to units, scale 0", lambda t: stream.depth_from_metres(np.ones((2, 2)), 0.0),
+     ValueError, "depth_scale must be a finite number > 0"),
+    ("metres to units, scale NaN", lambda t: stream.depth_from_metres(np.ones((2, 2)), np.nan),
+     ValueError, "depth_scale must be a finite number > 0"),
+    ("box annotations seq -1",
+     lambda t: stream.pack_boxes(BoxAnnotations.create(np.zeros((1, 8, 3)), seq=-1)),
+     ValueError, "seq must fit an unsigned 32-bit integer"),
+    ("box class id 2.7",
+     lambda t: BoxAnnotations.create(np.zeros((1, 8, 3)), class_id=np.array([2.7])),
+     ValueError, "class ids must be integers"),
+    ("points_in_box of a collapsed box",
+     lambda t: points_in_box(np.zeros((3, 3)), np.zeros((8, 3))),
+     ValueError, "a degenerate box"),
+    ("subsample every 2.5", lambda t: subsample(_cloud(), every=2.5),
+     ValueError, "every must be a positive integer, got 2.5"),
+    ("fuse_clouds of a list", lambda t: fuse_clouds(_cloud(), [1, 2, 3]),
+     ValueError, "argument 1 is a list"),
+    ("encode_frame colour codec for depth",
+     lambda t: encode_frame(CAM, DEPTH, COLOUR, depth_codec=JpegColour(80)),
+     ValueError, "depth_codec must be a depth codec"),
+    ("selection score NaN",
+     lambda t: pack_selection(Selection(0, 0, 0, float("nan"), (0.0, 0.0, 0.0), 0)),
+     ValueError, "score must be finite"),
+    ("loopback every 0",
+     lambda t: run_loopback([stream.RGBDFrame(DEPTH, COLOUR, CAM)], n_frames=1, every=0),
+     ValueError, "run_loopback: every must be an integer >= 1"),
+    ("TUM frame with a truncated PNG", lambda t: _tum(t, depth_bytes=_half),
+     ValueError, "d.png: unreadable image"),
+    ("depth_error every 0", lambda t: depth_error(CAM, DEPTH, DEPTH, every=0),
+     ValueError, "depth_error: every must be an integer >= 1"),
+    ("depth_error threshold < 0", lambda t: depth_error(CAM, DEPTH, DEPTH, threshold_m=-0.01),
+     ValueError, "threshold_m must be finite and >= 0"),
+    ("psnr of empty images",
+     lambda t: psnr(np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0, 3), np.uint8)),
+     ValueError, "psnr of empty images"),
+    ("camera depth_scale of two numbers",
+     lambda t: RGBDCamera.create(K, (480, 640), depth_scale=np.array([1000.0, 2.0])),
+     ValueError, "depth_scale must be a positive number"),
+    ("codec parameter not a number", lambda t: __import__("stream.loopback").loopback.parse_codec(
+        "jpeg:abc", "colour"), ValueError, "must be an integer, got 'abc'"),
+    ("register_colour valid of another shape", lambda t: register_colour(
+        jnp.ones((4, 3)), jnp.ones(3, bool), jnp.zeros((8, 8, 3), jnp.uint8), _k(), jnp.eye(4)),
+     ValueError, "valid must have the points' shape (4,)"),
+]
+
+
 @pytest.mark.parametrize("call, kind, text", [c[1:] for c in ERRORS], ids=[c[0] for c in ERRORS])
 def test_bad_input_raises_a_clear_error(call, kind, text, tmp_path):
     with pytest.raises(kind) as err:
