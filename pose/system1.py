@@ -182,7 +182,8 @@ class System1Config(eqx.Module):
             max_plane_rms=(self.max_plane_rms, *positive),
         )
         if all(is_concrete(v) for v in jax.tree.leaves(self.T_base_cam)):
-            check_pose(np.asarray(self.T_base_cam, np.float64), np.float64,
+            # a pose often computed in float32 and stored as Python floats: float32's tolerance
+            check_pose(np.asarray(self.T_base_cam, np.float64), np.float32,
                        what="System1Config.T_base_cam", convert=False)
         for name in ("n_neighbours", "box_angles", "min_segment_size", "capacity",
                      "max_segments", "max_iterations", "max_candidates"):
