@@ -20,24 +20,24 @@ Codecs use kornia-rs (the `vision` extra); the PCD loader reads with `pose.read_
 **The input contract** (`tests/stream/test_stream_bad_input.py` holds a case for each rule):
 
 - *Validated, with a `ValueError` naming the argument and the rule* (`CodecError` and
-  `MessageError` are `ValueError`s): camera calibration (`RGBDCamera.create`: finite
-  intrinsics with positive focal lengths and no skew, rigid poses, a positive depth scale,
-  1..65535 pixels, a scalar depth scale); intrinsics and poses reaching the jitted functions (`depth_to_points`,
-  `project_points`, `register_colour`, `reconstruct`, `to_world`, `reconstruct_world`: fx,
-  fy > 0 and finite, poses finite and rigid) and `depth_from_units`' scale, **also inside
-  the compiled program** (`equinox.error_if`: the package's entry points raise the message
-  first, `checks.clear_errors`; inside a caller's own `jit` the same message arrives wrapped
-  in JAX's runtime error); image shapes and dtypes (uint16 depth, uint8 RGB colour, the
-  camera's shapes, a `valid` mask of the points' shape); codecs of the right kind and their
-  parameters; metres-to-units scales (finite and > 0); frame-message fields (sequence number,
-  camera id and times must fit their fields, at `encode_frame` as at `pack_message`); every
-  byte of a message, box annotations and selections (magic, version, sizes, CRC-32: a corrupt
-  or truncated one never parses); box corners, scores, rotations, integer class ids and a
-  32-bit `seq`; selections' centres and scores; degenerate boxes (`points_in_box`); steps that
-  are not positive integers (`subsample`, `run_loopback`, `depth_error`) and negative error
-  thresholds; empty images (`psnr`); PCD files (a missing or inconsistent header, fewer or more
-  rows than declared, truncated binary data) and unreadable PNGs (`load_tum_frame`): the file
-  and the reason are named.
+  `MessageError` are `ValueError`s): camera calibration (`RGBDCamera.create`: finite intrinsics
+  with positive focal lengths and no skew, rigid poses, a positive scalar depth scale, 1..65535
+  pixels); intrinsics and poses reaching the jitted functions (`depth_to_points`,
+  `project_points`, `register_colour`, `reconstruct`, `to_world`, `reconstruct_world`: fx, fy >
+  0 and finite, poses finite and rigid) and `depth_from_units`' scale, **also inside the
+  compiled program** (`equinox.error_if`: the package's entry points raise the message first,
+  `checks.clear_errors`; inside a caller's own `jit` the same message arrives wrapped in JAX's
+  runtime error); image shapes and dtypes (uint16 depth, uint8 RGB colour, the camera's shapes,
+  a `valid` mask of the points' shape); codecs of the right kind and their parameters;
+  metres-to-units scales (finite and > 0); frame-message fields (sequence number, camera id and
+  times must fit their fields, at `encode_frame` as at `pack_message`); every byte of a message,
+  box annotations and selections (magic, version, sizes, CRC-32: a corrupt or truncated one
+  never parses); box corners, scores, rotations, integer class ids and a 32-bit `seq`;
+  selections' centres and scores; degenerate boxes (`points_in_box`); steps that are not
+  positive integers (`subsample`, `run_loopback`, `depth_error`) and negative error thresholds;
+  empty images (`psnr`); PCD files (a missing or inconsistent header, fewer or more rows than
+  declared, truncated binary data) and unreadable PNGs (`load_tum_frame`): the file and the
+  reason are named.
 - *Masked, documented and never passed on as numbers*: depth 0, negative, NaN or inf is no
   return (`valid` false, the point 0); points outside the colour camera's view have no
   colour (`has_colour` false).
