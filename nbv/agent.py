@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from checks import check_count, check_options
 from nbv.candidates import Candidates, CandidateSpec
 from nbv.gpis_adapter import GPISMapSpec
 from nbv.grasp import GraspSpec
@@ -134,6 +135,37 @@ class EpisodeSpec(eqx.Module):
     aim_memory: float | None = eqx.field(static=True, default=None)
     predict_grasp: bool = eqx.field(static=True, default=False)
     covered_fallback: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        # static sizes and counts: a budget of 0 cycles is an episode of the first look only
+        # (`EpisodeResult.records` None); no re-settling after a pick (`pick_steps=0`) and a
+        # brick known from 0 pixels (every present brick, an oracle) are allowed too
+        for name, minimum in (("max_piles", 1), ("cycles", 0), ("pick_steps", 0),
+                              ("path_samples", 1), ("min_brick_pixels", 0),
+                              ("failure_capacity", 1)):
+            check_count(getattr(self, name), f"EpisodeSpec.{name}", minimum)
+        if self.track_slots is not None:
+            check_count(self.track_slots, "EpisodeSpec.track_slots", 1)
+        size = self.perception_size
+        if (not isinstance(size, tuple) or len(size) != 2
+                or not all(isinstance(s, int | np.integer) and not isinstance(s, bool)
+                           and s >= 1 for s in size)):
+            raise ValueError(f"EpisodeSpec.perception_size must be a tuple (height, width) of "
+                             f"integers >= 1, got {size!r}")
+        positive = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        nonnegative = (lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+        optional = {name: (getattr(self, name), *rule) for name, rule in
+                    (("cover_margin", nonnegative), ("aim_memory", positive))
+                    if getattr(self, name) is not None}
+        check_options(
+            "EpisodeSpec", fall_threshold=(self.fall_threshold, *positive),
+            octomap_resolution=(self.octomap_resolution, *positive),
+            min_move=(self.min_move, *nonnegative),
+            coverage_tolerance=(self.coverage_tolerance, *nonnegative),
+            forget_margin=(self.forget_margin, *nonnegative),
+            detours=(tuple(self.detours), *positive), close_in=(tuple(self.close_in), *positive),
+            **optional,
+        )
 
 
 def thesis_loop(spec: EpisodeSpec) -> EpisodeSpec:

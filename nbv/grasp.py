@@ -28,7 +28,10 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
+
+from checks import check_options
 
 __all__ = ["GRASP_REASONS", "Grasp", "GraspSpec", "grasp", "top_face"]
 
@@ -51,13 +54,20 @@ class GraspSpec(eqx.Module):
     above it a contact still counts as the aimed face), `approach_height` (0.3: the pre-grasp
     pose above the aimed face the guarded move starts from; a contact above the aimed face up
     to this height is a brick met early), `max_tilt` (0.35 rad, 20 degrees), `edge_margin`
-    (0.03, the magnet's radius: the line must meet the face this far inside its edges)."""
+    (0.03, the magnet's radius: the line must meet the face this far inside its edges).
+    Concrete ones are checked when the spec is made: each finite and >= 0."""
 
     centre_tolerance: float | Array = 0.1
     height_tolerance: float | Array = 0.1
     approach_height: float | Array = 0.3
     max_tilt: float | Array = 0.35
     edge_margin: float | Array = 0.03
+
+    def __check_init__(self):
+        rule = (lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+        check_options("GraspSpec", **{name: (getattr(self, name), *rule) for name in (
+            "centre_tolerance", "height_tolerance", "approach_height", "max_tilt",
+            "edge_margin")})
 
 
 class Grasp(eqx.Module):

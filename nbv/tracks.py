@@ -32,9 +32,11 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from checks import check_options
 from nbv.perceivers import BrickDetections
 from nbv.utility import BrickBelief
 from pose.rotation_averaging import matrix_to_quaternion, quaternion_to_matrix
@@ -55,7 +57,10 @@ _SYMMETRIES = jnp.asarray(
 
 class TrackSpec(eqx.Module):
     """The belief's numbers: `gate` (m, 0.1), `class_tolerance` (m, 0.05), `min_hits` (1),
-    `max_misses` (2), `max_range` (m, 3.5), `occlusion_margin` (m, 0.15)."""
+    `max_misses` (2), `max_range` (m, 3.5), `occlusion_margin` (m, 0.15). Concrete ones are
+    checked when the spec is made: `gate` and `max_range` finite and > 0, `class_tolerance` and
+    `occlusion_margin` finite and >= 0, `min_hits` and `max_misses` integers >= 1 (0 would
+    confirm every track at once, or drop it)."""
 
     gate: float | Array = 0.1
     class_tolerance: float | Array = 0.05
@@ -63,6 +68,16 @@ class TrackSpec(eqx.Module):
     max_misses: int | Array = 2
     max_range: float | Array = 3.5
     occlusion_margin: float | Array = 0.15
+
+    def __check_init__(self):
+        positive = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        nonnegative = (lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+        count = (lambda v: (v >= 1) & (v == np.floor(v)), "an integer >= 1")
+        check_options("TrackSpec", gate=(self.gate, *positive),
+                      max_range=(self.max_range, *positive),
+                      class_tolerance=(self.class_tolerance, *nonnegative),
+                      occlusion_margin=(self.occlusion_margin, *nonnegative),
+                      min_hits=(self.min_hits, *count), max_misses=(self.max_misses, *count))
 
 
 class Tracks(eqx.Module):
