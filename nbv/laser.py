@@ -15,8 +15,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from checks import check_count, check_finite, check_options, is_concrete
 from nbv.grid import GroundGrid, cell_index, inside_grid
 
 __all__ = ["LaserSpec", "laser_scan", "update_obstacles"]
@@ -27,13 +29,23 @@ class LaserSpec(eqx.Module):
 
     **Fields:** `height` (scan plane above the ground, m: under the 0.2 m of a brick lying
     flat, so that every brick is seen); `max_range` (m); `rays` (static, beams over the full
-    turn); `samples` (static, samples per beam, evenly up to `max_range`).
+    turn); `samples` (static, samples per beam, evenly up to `max_range`). Concrete numbers
+    are checked when the spec is made: `height` finite and >= 0, `max_range` finite and > 0,
+    `rays` and `samples` integers >= 1.
     """
 
     height: float | Array = 0.1
     max_range: float | Array = 4.0
     rays: int = eqx.field(static=True, default=360)
     samples: int = eqx.field(static=True, default=80)
+
+    def __check_init__(self):
+        check_count(self.rays, "LaserSpec.rays", 1)
+        check_count(self.samples, "LaserSpec.samples", 1)
+        check_options("LaserSpec",
+                      height=(self.height, lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0"),
+                      max_range=(self.max_range, lambda v: np.isfinite(v) & (v > 0),
+                                 "finite and > 0"))
 
 
 def laser_scan(
@@ -49,8 +61,12 @@ def laser_scan(
     `spec.height`, or at the grid's edge or its range.
 
     **Returns:** ``(hit, free)``, `bool[H, W]` each: the cells where a beam ended on an obstacle,
-    and the cells beams crossed before ending (never a hit cell).
+    and the cells beams crossed before ending (never a hit cell). **Raises:** `ValueError` for
+    a concrete `pose` that is not finite (a NaN pose would see nothing; a traced one is not
+    checked).
     """
+    if is_concrete(pose):
+        check_finite(pose, "laser_scan: pose")
     angles = pose[2] + jnp.arange(spec.rays) * (2 * jnp.pi / spec.rays)
     directions = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
     t = (jnp.arange(spec.samples) + 1.0) * (spec.max_range / spec.samples)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from checks import check_options, is_concrete
+from checks import check_finite, check_options, is_concrete
 
 __all__ = [
     "RobotSpec",
@@ -67,7 +67,11 @@ class RobotSpec(eqx.Module):
             "RobotSpec", fx=(self.fx, *positive), fy=(self.fy, *positive),
             base_radius=(self.base_radius, *positive), reach_max=(self.reach_max, *positive),
             camera_height=(self.camera_height, *positive), near=(self.near, *positive),
+            reach_height=(self.reach_height, *positive),
             reach_min=(self.reach_min, lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0"),
+            camera_pitch=(self.camera_pitch, np.isfinite, "finite"),
+            arm_offset=(self.arm_offset, np.isfinite, "finite"),
+            camera_offset=(self.camera_offset, np.isfinite, "finite"),
         )
         check_options("RobotSpec", reach=(np.subtract(self.reach_max, self.reach_min)
                                           if is_concrete(self.reach_max)
@@ -108,8 +112,11 @@ def camera_pose(pose: Float[Array, "3"], robot: RobotSpec) -> Float[Array, "4 4"
     """``T_world_cam`` of the camera for base pose ``(x, y, yaw)``.
 
     The optical axis points along the base's heading, tilted down by `camera_pitch`; image x
-    points to the base's right.
+    points to the base's right. **Raises:** `ValueError` for a concrete `pose` that is not
+    finite (a traced one, under `jax.jit` or `jax.vmap`, is not checked: its NaN stays NaN).
     """
+    if is_concrete(pose):
+        check_finite(pose, "camera_pose: pose")
     c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
     cp, sp = jnp.cos(robot.camera_pitch), jnp.sin(robot.camera_pitch)
     forward = jnp.stack([c, s, jnp.zeros_like(c)])

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from checks import check_options
+from checks import check_count, check_options
 from nbv.candidates import Candidates
 from nbv.grid import bilinear, inside_grid, nearest
 from nbv.mapview import MapView, surface_normals, surface_points
@@ -151,6 +151,11 @@ class UtilitySpec(eqx.Module):
     - `travel_scale`: length scale of the travel score, metres.
     - `failure_radius`: radius of the failure penalty around a failed view, metres.
     - `eps`: floor added to normalised scores in the product, so ``log`` stays finite.
+
+    Concrete options are checked when the spec is made: `noise`, `sharpness`,
+    `facing_sharpness`, `travel_scale` and `failure_radius` finite and > 0; `occlusion_margin`
+    and `eps` finite and >= 0; `level` finite; `occlusion_steps` an integer >= 0,
+    `annulus_samples` one >= 1.
     """
 
     combine: str = eqx.field(static=True, default="product")
@@ -168,6 +173,18 @@ class UtilitySpec(eqx.Module):
     def __check_init__(self):
         if self.combine not in ("product", "sum"):
             raise ValueError(f"combine must be 'product' or 'sum', got {self.combine!r}")
+        check_count(self.occlusion_steps, "UtilitySpec.occlusion_steps", 0)
+        check_count(self.annulus_samples, "UtilitySpec.annulus_samples", 1)
+        positive = (lambda v: np.isfinite(v) & (v > 0), "finite and > 0")
+        nonnegative = (lambda v: np.isfinite(v) & (v >= 0), "finite and >= 0")
+        check_options(
+            "UtilitySpec", noise=(self.noise, *positive), sharpness=(self.sharpness, *positive),
+            facing_sharpness=(self.facing_sharpness, *positive),
+            travel_scale=(self.travel_scale, *positive),
+            failure_radius=(self.failure_radius, *positive),
+            occlusion_margin=(self.occlusion_margin, *nonnegative),
+            eps=(self.eps, *nonnegative), level=(self.level, np.isfinite, "finite"),
+        )
 
 
 class BrickBelief(eqx.Module):
@@ -298,7 +315,9 @@ class FailureMemory(eqx.Module):
 
     @classmethod
     def empty(cls, capacity: int = 8, dtype=None) -> FailureMemory:
-        """No entries; positions of `dtype` (the default float dtype if None)."""
+        """No entries; positions of `dtype` (the default float dtype if None). **Raises:**
+        `ValueError` for a `capacity` that is not an integer >= 1."""
+        capacity = check_count(capacity, "FailureMemory.empty: capacity", 1)
         return cls(
             jnp.zeros((capacity, 2), dtype), jnp.zeros(capacity, bool), jnp.zeros((), jnp.int32)
         )
