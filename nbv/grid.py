@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from checks import check_options
+from checks import check_options, is_concrete
 
 __all__ = ["GroundGrid", "bilinear", "cell_centres", "inside_grid", "nearest"]
 
@@ -94,10 +94,16 @@ def bilinear(
 
     - `grid`: the grid geometry.
     - `field`: `float[H, W]` values at the cell centres.
-    - `xy`: `float[2]`, world point; outside the grid the border values are extended.
+    - `xy`: `float[2]`, world point; outside the grid the border values are extended (also
+        to an infinite coordinate).
 
-    **Returns:** a scalar, differentiable in `xy` (inside cells) and in `field`.
+    **Returns:** a scalar, differentiable in `xy` (inside cells) and in `field`. **Raises:**
+    `ValueError` for a concrete `xy` holding NaN. A traced one (under `jax.vmap` or
+    `jax.jit`, as every caller in `nbv` has it) is not checked, so that the hot loops pay
+    nothing: a NaN coordinate then reads NaN.
     """
+    if is_concrete(xy) and np.any(np.isnan(np.asarray(xy, np.float64))):
+        raise ValueError(f"bilinear: xy must not be NaN, got {np.asarray(xy)}")
     ny, nx = grid.shape
     rc = _fractional_index(grid, xy)
     rc = jnp.clip(rc, 0.0, jnp.asarray([ny - 1, nx - 1], float))

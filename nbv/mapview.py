@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from checks import is_concrete
 from nbv.grid import GroundGrid, cell_centres
 
 __all__ = ["MapView", "grid_gradient_norm", "surface_normals", "surface_points"]
@@ -42,7 +44,17 @@ class MapView(eqx.Module):
         variance: Float[ArrayLike, "H W"],
         frontier: Float[ArrayLike, "H W"] | None = None,
     ) -> MapView:
-        """A view from arrays; without `frontier`, the norm of the variance's grid gradient."""
+        """A view from arrays; without `frontier`, the norm of the variance's grid gradient.
+
+        **Raises:** `ValueError` for arrays of another shape than the grid's, or concrete ones
+        holding NaN or infinity (traced ones, under `jax.vmap` or `jax.jit`, are not checked).
+        """
+        for name, values in (("height", height), ("variance", variance), ("frontier", frontier)):
+            if values is not None and is_concrete(values):
+                bad = int(np.count_nonzero(~np.isfinite(np.asarray(values, np.float64))))
+                if bad:
+                    raise ValueError(f"MapView.from_arrays: {name} must be finite, got {bad} "
+                                     f"non-finite cells")
         height = jnp.asarray(height, float)
         variance = jnp.clip(jnp.asarray(variance, float), 0.0, 1.0)
         if height.shape != grid.shape or variance.shape != grid.shape:
