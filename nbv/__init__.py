@@ -35,9 +35,16 @@
   belief over bricks across views is `Tracks` (`update_tracks`, `remove_track`, `TrackSpec`).
 
 **The input contract** (`tests/nbv/test_nbv_bad_input.py`): specs (`GroundGrid`, `RobotSpec`,
-`CandidateSpec`, `UtilityWeights`) refuse impossible concrete numbers by name when they are
-made (traced ones, as learning makes them, are not checked); `select_nbv` never chooses a
-candidate whose utility is NaN or infinite, nor from a non-finite pose, and says so
+`CandidateSpec`, `UtilityWeights`, `UtilitySpec`, `EpisodeSpec`, `LaserSpec`, `TrackSpec`,
+`GraspSpec`) refuse impossible concrete numbers by name when they are made: sizes and counts
+that are no integers of their minimum, lengths and tolerances that are not finite or are
+negative (traced ones, as learning makes them, are not checked); a budget of 0 cycles (the
+first look only) and 0 re-settling steps are allowed; `FailureMemory.empty` refuses a
+capacity < 1. Concrete NaN input is refused where it enters: `MapView.from_arrays` (non-finite
+cells), `camera_pose` and `laser_scan` (a pose), `bilinear` (a NaN point; an infinite one reads
+the border). Under `jax.jit` or `jax.vmap` these lookups are not checked, so the compiled loop
+pays nothing: a traced NaN reads NaN there. `select_nbv` never chooses a candidate whose
+utility is NaN or infinite, nor from a non-finite pose, and says so
 (`status.NON_FINITE_UTILITY`); nothing to do is a status, not an error (`nbv.status`).
 """
 
