@@ -7,6 +7,10 @@
 - `field_mesh`: both for a GPIS field, keeping only voxels whose variance is at most
   `max_variance` (so unexplored space, which reads as the prior, yields no surface) and taking
   vertex normals from the field itself (the GP's gradient, not the voxel gradient);
+- `map_values`, `sample_map`, `map_mesh`: a `GPISMap` queried at many points from the host
+  in padded batches of one shape (one compiled query), on a grid where only cells holding a
+  cluster are queried (elsewhere: empty space), and its zero level set with the variance at
+  the vertices;
 - `write_ply`: a PLY file (binary little-endian or ASCII) with vertices, optional normals,
   colours, and faces, written with numpy alone.
 
@@ -27,14 +31,19 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, ArrayLike, Float
 
+from gpis_jax.map import GPISMap, query_map
 from optional_extras import require
 
 __all__ = [
+    "MapVolume",
     "Mesh",
     "evaluate_grid",
     "field_mesh",
     "grid_points",
+    "map_mesh",
+    "map_values",
     "marching_cubes",
+    "sample_map",
     "write_ply",
 ]
 
@@ -182,6 +191,93 @@ def field_mesh(
     bad = np.linalg.norm(normals, axis=1) < 0.5
     normals[bad] = mesh.normals[bad]
     return mesh._replace(normals=normals)
+
+
+def map_values(
+    m: GPISMap, x: ArrayLike, *, chunk: int = 65536
+) -> tuple[np.ndarray, np.ndarray]:
+    """The map's signed distance and variance at the points `x` (`(N, 3)`, world), queried in
+    padded batches of `chunk` points (one compiled `query_map` for every call of that size).
+
+    **Returns:** `(distance, variance)`, float64 numpy arrays of shape `(N,)`.
+    """
+    x = np.asarray(x, np.float64).reshape(-1, 3)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    distance, variance = np.empty(len(x)), np.empty(len(x))
+    for i in range(0, len(x), chunk):
+        part = x[i : i + chunk]
+        pad = np.zeros((chunk, 3), np.dtype(m.dtype))
+        pad[: len(part)] = part
+        sample = query_map(m, jnp.asarray(pad))
+        distance[i : i + len(part)] = np.asarray(sample.distance)[: len(part)]
+        variance[i : i + len(part)] = np.asarray(sample.variance)[: len(part)]
+    return distance, variance
+
+
+class MapVolume(NamedTuple):
+    """`sample_map`'s grid: corners `lower`, `upper` (float64 `(3,)`, world; `upper` snapped to
+    the resolution), `distance` and `variance` (`(nx, ny, nz)` float64) and `queried` (the share
+    of grid points that lay in a cluster's cell and were queried)."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    distance: np.ndarray
+    variance: np.ndarray
+    queried: float
+
+
+def sample_map(
+    m: GPISMap, lower: ArrayLike, upper: ArrayLike, resolution: float, *, chunk: int = 65536
+) -> MapVolume:
+    """The map's distance and variance on the grid of spacing `resolution` from `lower` to
+    (at most) `upper`. Only points in a cell holding a cluster are queried (`map_values`);
+    the others are empty space: distance `resolution`, variance 1 (the prior's, normalised).
+    """
+    lower = np.asarray(lower, np.float64)
+    upper = np.asarray(upper, np.float64)
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"resolution must be finite and > 0, got {resolution}")
+    shape = tuple(int(np.floor((h - lo) / resolution)) + 1
+                  for lo, h in zip(lower, upper, strict=True))
+    upper = lower + resolution * (np.asarray(shape) - 1)
+    x = np.asarray(grid_points(lower, upper, shape)).reshape(-1, 3)
+    cells = np.floor((x - np.asarray(m.origin)) / float(m.cell)).astype(int)
+    inside = np.all((cells >= 0) & (cells < np.asarray(m.grid)), axis=1)
+    cells = np.clip(cells, 0, np.asarray(m.grid) - 1)
+    slot = np.asarray(m.cluster_slot)[cells[:, 0], cells[:, 1], cells[:, 2]]
+    ask = np.flatnonzero(inside & (slot >= 0))
+    distance = np.full(len(x), float(resolution))
+    variance = np.ones(len(x))
+    if len(ask):
+        distance[ask], variance[ask] = map_values(m, x[ask], chunk=chunk)
+    return MapVolume(lower, upper, distance.reshape(shape), variance.reshape(shape),
+                     len(ask) / len(x))
+
+
+def map_mesh(
+    m: GPISMap,
+    lower: ArrayLike,
+    upper: ArrayLike,
+    resolution: float,
+    *,
+    max_variance: float | None = None,
+    chunk: int = 65536,
+) -> tuple[Mesh, np.ndarray]:
+    """The zero level set of the map on `sample_map`'s grid (`marching_cubes`; with
+    `max_variance`, only voxels whose variance is at most it), and the map's variance at its
+    vertices.
+
+    **Returns:** `(mesh, vertex_variance)`; an empty mesh and an empty array when nothing is
+    mapped in the box.
+    """
+    volume = sample_map(m, lower, upper, resolution, chunk=chunk)
+    mask = None if max_variance is None else volume.variance <= max_variance
+    mesh = marching_cubes(np.nan_to_num(volume.distance, nan=resolution), volume.lower,
+                          volume.upper, mask=mask)
+    if len(mesh.vertices) == 0:
+        return mesh, np.zeros(0)
+    return mesh, map_values(m, mesh.vertices, chunk=chunk)[1]
 
 
 def write_ply(

@@ -43,10 +43,10 @@ from gpis_jax import (  # noqa: E402
     ClassicField,
     Matern32,
     create_map,
-    grid_points,
     integrate,
+    map_values,
     marching_cubes,
-    query_map,
+    sample_map,
 )
 from paper_figs._data import living_room_sequence  # noqa: E402
 from paper_figs.registry import Row  # noqa: E402
@@ -99,39 +99,16 @@ def fuse(depth, poses, K, cfg):
     return m, seconds
 
 
-def _grid(res: float):
-    lo = np.asarray(LOWER)
-    shape = tuple(int(np.floor((h - l) / res)) + 1 for l, h in zip(LOWER, UPPER, strict=True))
-    upper = lo + res * (np.asarray(shape) - 1)
-    return lo, upper, shape, np.asarray(grid_points(lo, upper, shape)).reshape(-1, 3)
-
-
 def _query(m, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The map's distance and variance at `x` (N, 3), in padded batches of one shape (one
-    compiled query)."""
-    distance, variance = np.empty(len(x)), np.empty(len(x))
-    for i in range(0, len(x), QUERY_BATCH):
-        part = x[i : i + QUERY_BATCH]
-        pad = np.zeros((QUERY_BATCH, 3), np.float32)
-        pad[: len(part)] = part
-        s = query_map(m, jnp.asarray(pad))
-        distance[i : i + len(part)] = np.asarray(s.distance)[: len(part)]
-        variance[i : i + len(part)] = np.asarray(s.variance)[: len(part)]
-    return distance, variance
+    """The map's distance and variance at `x` (N, 3) (`gpis_jax.map_values`)."""
+    return map_values(m, x, chunk=QUERY_BATCH)
 
 
 def sample_volume(m, res: float):
-    """Distance and variance of the map on the grid; points in a cell without a cluster are
-    empty space (distance `res`, variance 1) and are not queried."""
-    lo, hi, shape, x = _grid(res)
-    cells = np.floor((x - np.asarray(m.origin)) / float(m.cell)).astype(int)
-    cells = np.clip(cells, 0, np.asarray(m.grid) - 1)
-    slot = np.asarray(m.cluster_slot)[cells[:, 0], cells[:, 1], cells[:, 2]]
-    ask = np.flatnonzero(slot >= 0)
-    distance = np.full(len(x), res, np.float64)
-    variance = np.ones(len(x), np.float64)
-    distance[ask], variance[ask] = _query(m, x[ask])
-    return lo, hi, distance.reshape(shape), variance.reshape(shape), len(ask) / len(x)
+    """Distance and variance of the map on the grid (`gpis_jax.sample_map`): points in a cell
+    without a cluster are empty space (distance `res`, variance 1) and are not queried."""
+    v = sample_map(m, LOWER, UPPER, res, chunk=QUERY_BATCH)
+    return v.lower, v.upper, v.distance, v.variance, v.queried
 
 
 def tsdf_mesh(depth, poses, K, res: float):

@@ -153,42 +153,14 @@ def _corners(position, rotation, extents) -> np.ndarray:
 
 
 def _gpis_mesh(m, lower, upper, resolution: float, chunk: int = 8192):
-    """The zero level set of the GPIS map `m` on a grid of `resolution` in the box, only
-    cells with a cluster queried (elsewhere: empty space), and the variance at its vertices."""
-    import jax.numpy as jnp
+    """The zero level set of the GPIS map `m` in the box (`gpis_jax.map_mesh`: only cells
+    with a cluster queried) and the variance at its vertices."""
+    from gpis_jax import map_mesh
 
-    from gpis_jax import grid_points, marching_cubes, query_map
-
-    lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
-    shape = tuple(int(np.floor((h - lo) / resolution)) + 1 for lo, h in zip(lower, upper,
-                                                                              strict=True))
-    upper = lower + resolution * (np.asarray(shape) - 1)
-    x = np.asarray(grid_points(lower, upper, shape)).reshape(-1, 3)
-    cells = np.floor((x - np.asarray(m.origin)) / float(m.cell)).astype(int)
-    inside = np.all((cells >= 0) & (cells < np.asarray(m.grid)), axis=1)
-    cells = np.clip(cells, 0, np.asarray(m.grid) - 1)
-    slot = np.asarray(m.cluster_slot)[cells[:, 0], cells[:, 1], cells[:, 2]]
-    ask = np.flatnonzero(inside & (slot >= 0))
-
-    def query(points):
-        d, v = np.empty(len(points)), np.empty(len(points))
-        dtype = np.asarray(m.points).dtype
-        for i in range(0, len(points), chunk):
-            part = points[i : i + chunk]
-            pad = np.zeros((chunk, 3), dtype)
-            pad[: len(part)] = part
-            s = query_map(m, jnp.asarray(pad))
-            d[i : i + len(part)] = np.asarray(s.distance)[: len(part)]
-            v[i : i + len(part)] = np.asarray(s.variance)[: len(part)]
-        return d, v
-
-    distance = np.full(len(x), resolution)
-    if len(ask):
-        distance[ask] = query(x[ask])[0]
-    mesh = marching_cubes(np.nan_to_num(distance.reshape(shape), nan=resolution), lower, upper)
+    mesh, variance = map_mesh(m, lower, upper, resolution, chunk=chunk)
     if len(mesh.vertices) == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros(0)
-    return mesh.vertices, mesh.faces, query(np.asarray(mesh.vertices, np.float64))[1]
+    return mesh.vertices, mesh.faces, variance
 
 
 def _height_mesh(view):

@@ -120,3 +120,42 @@ def test_ply_rejects_bad_arrays(tmp_path):
         write_ply(tmp_path / "x.ply", np.zeros((3, 3)), np.array([[0, 1, 3]]))
     with pytest.raises(ValueError, match="integer"):
         write_ply(tmp_path / "x.ply", np.zeros((3, 3)), np.array([[0.0, 1, 2]]))
+
+
+def test_a_map_sampled_on_a_grid_queries_cluster_cells_only_and_meshes_its_sphere():
+    from gpis_jax import ClassicField, create_map, map_mesh, map_values, query_map, sample_map
+    from gpis_jax.map import add_points
+
+    rng = np.random.default_rng(0)
+    leaf = 0.0125
+    v = rng.standard_normal((4000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    p = 0.05 * v
+    _, first = np.unique(np.floor((p + 0.1) / leaf).astype(int), axis=0, return_index=True)
+    p, v = p[np.sort(first)], v[np.sort(first)]
+    m = create_map(np.full(3, -0.1), np.full(3, 0.1), kernel=Matern32(0.04),
+                   field=ClassicField(), cell=0.05, leaf_per_cell=4, max_points=1024,
+                   max_clusters=64, cluster_points=24, dtype=jnp.float64)
+    k = len(p)
+    m = add_points(m, p, v, np.full(k, 1e-4), np.full(k, 1e-3), np.ones(k, bool),
+                   np.zeros(k, bool))
+    volume = sample_map(m, np.full(3, -0.1), np.full(3, 0.1), 0.01, chunk=512)
+    assert volume.distance.shape == (21, 21, 21) and 0.0 < volume.queried < 1.0
+    # the points queried read as `query_map` does, the others are empty space
+    x = np.stack(np.meshgrid(*[np.linspace(-0.1, 0.1, 21)] * 3, indexing="ij"), -1)
+    cells = np.floor((x + 0.1) / 0.05).astype(int)
+    inside = np.all((cells >= 0) & (cells < 4), -1)  # the upper face lies outside the grid
+    cells = np.clip(cells, 0, 3)
+    held = inside & (np.asarray(m.cluster_slot)[cells[..., 0], cells[..., 1], cells[..., 2]] >= 0)
+    assert np.all(volume.distance[~held] == 0.01) and np.all(volume.variance[~held] == 1.0)
+    some = x[held][::37]
+    direct = query_map(m, jnp.asarray(some))
+    np.testing.assert_allclose(volume.distance[held][::37], np.asarray(direct.distance),
+                               rtol=1e-9, atol=1e-12)
+    d, var = map_values(m, some, chunk=64)  # other padding, same values
+    np.testing.assert_allclose(d, np.asarray(direct.distance), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(var, np.asarray(direct.variance), rtol=1e-9, atol=1e-12)
+    mesh, vertex_variance = map_mesh(m, np.full(3, -0.1), np.full(3, 0.1), 0.01, chunk=512)
+    radius = np.linalg.norm(mesh.vertices, axis=1)
+    assert len(radius) > 100 and vertex_variance.shape == radius.shape
+    assert np.median(np.abs(radius - 0.05)) < 2e-3
