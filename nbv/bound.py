@@ -6,8 +6,9 @@ the line at the aim must meet the aimed brick's own top face, near its centre, a
 centre must lie in the arm's reach). `pick_bound` removes the first: every cycle it knows every
 present brick's true pose and picks, by the loop's own order (the highest first), a brick that
 
-- the magnet aimed at its true top-face centre lifts (`grasp` against the true scene: no other
-  brick's face lies on that line above it, the face is not tilted beyond `max_tilt`), and
+- the magnet aimed at its true top-face centre lifts (`nbv.select.liftable` with the true
+  boxes as the world: no other brick's face lies on that line above it, far off its centre,
+  the face is not tilted beyond `max_tilt`), and
 - some candidate base pose of the loop's rings reaches (`scene_candidates` on the true height
   map, every cell known, at `spec.candidates.standoff` and each `spec.close_in` stand-off;
   `brick_reachable` of the true centre);
@@ -29,11 +30,11 @@ from jaxtyping import Array, Bool, Int
 
 from nbv.agent import EpisodeSpec, true_height
 from nbv.candidates import scene_candidates
-from nbv.grasp import grasp
+from nbv.select import liftable
 from nbv.sensing import sensor_world
 from nbv.utility import BrickBelief, brick_reachable
 from scenes.model import SceneModel
-from scenes.physics import SimState
+from scenes.physics import SimState, object_positions
 from scenes.picking import pick
 
 __all__ = ["PickBound", "pick_bound", "pickable_now"]
@@ -64,11 +65,11 @@ class PickBound(eqx.Module):
 
 
 def pickable_now(model: SceneModel, sim: SimState, spec: EpisodeSpec) -> Bool[Array, " n"]:
-    """The present bricks that the magnet, aimed at the true top face, lifts (`nbv.grasp` against
-    the true scene) and that a base pose of the loop's rings reaches (module docstring)."""
+    """The present bricks that the magnet, aimed at the true top face, lifts (`nbv.select
+    .liftable`, the true boxes as the world) and that a base pose of the loop's rings reaches
+    (module docstring)."""
     world = sensor_world(model, sim)
     dtype = world.position.dtype
-    n = world.position.shape[0]
     height = true_height(model, sim, spec.grid)
     known = jnp.ones_like(height)
     standoffs = jnp.asarray((spec.candidates.standoff, *spec.close_in), dtype)
@@ -83,15 +84,11 @@ def pickable_now(model: SceneModel, sim: SimState, spec: EpisodeSpec) -> Bool[Ar
         return jnp.any(reach & cands.valid[:, None], axis=0)
 
     reached = jnp.any(jax.vmap(ring)(standoffs), axis=0)
-    everywhere = jnp.ones(n, bool)
-
-    def lifts(b):
-        g = grasp(world.position[b], world.rotation[b], world.extents[b], world.position,
-                  world.rotation, world.extents, world.present, everywhere, jnp.bool_(True),
-                  spec.grasp)
-        return g.success & (g.brick == b)
-
-    return world.present & reached & jax.vmap(lifts)(jnp.arange(n))
+    # the magnet aimed at each true top face, the true boxes the world (`liftable`): a brick
+    # met early above the aimed one and lifted is higher, so the highest-first pick takes it
+    truth = BrickBelief(world.position, world.present, rotation=world.rotation,
+                        extents=world.extents)
+    return liftable(truth, spec.grasp).valid & reached
 
 
 def pick_bound(
@@ -113,7 +110,7 @@ def pick_bound(
     def step(carry, _):
         sim, picked = carry
         ok = pickable_now(model, sim, spec)
-        z = sensor_world(model, sim).position[:, 2]
+        z = object_positions(model, sim.qpos)[:, 2]
         index = jnp.where(jnp.any(ok), jnp.argmax(jnp.where(ok, z, -jnp.inf)), -1)
         result = pick(model, sim, index, steps=spec.pick_steps, threshold=spec.fall_threshold)
         sim = jax.tree.map(lambda new, old: jnp.where(index >= 0, new, old), result.state, sim)

@@ -99,11 +99,6 @@ def fuse(depth, poses, K, cfg):
     return m, seconds
 
 
-def _query(m, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The map's distance and variance at `x` (N, 3) (`gpis_jax.map_values`)."""
-    return map_values(m, x, chunk=QUERY_BATCH)
-
-
 def sample_volume(m, res: float):
     """Distance and variance of the map on the grid (`gpis_jax.sample_map`): points in a cell
     without a cluster are empty space (distance `res`, variance 1) and are not queried."""
@@ -206,7 +201,7 @@ def run(quick: bool, out: Path) -> list[Row]:
     stats = compare(ours_pts, peer_pts)
 
     verts = np.asarray(mesh.vertices, np.float64)
-    _, var_v = _query(m, verts)
+    _, var_v = map_values(m, verts, chunk=QUERY_BATCH)
     spread = disagreement(verts, depth, poses, K)
     ok = np.isfinite(spread)
     rho = float(spearmanr(spread[ok], var_v[ok]).statistic)
